@@ -4,15 +4,20 @@ Contributions are summed per path during a batch (`PathAccumulator`), then
 splatted to pixels with one bincount per layer and channel (box filter: every
 sample counts fully for the pixel it was taken in). A pass is added to the
 image only once it is complete, so a time-limited render is the average of the
-passes that finished.
+passes that finished, and `combined()` (for previews while rendering) shows
+the same average of the passes finished so far.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
 from .render import LAYERS
 from .sampling import rows, set_rows
+
+PREVIEW_EVERY = 0.5   # seconds between previews (each one costs an image copy)
 
 
 class PathAccumulator:
@@ -62,17 +67,51 @@ class Film:
         self._pass[:] = 0.0
         self._pass_samples[:] = 0.0
 
+    def _means(self):
+        denom = np.maximum(self.samples, 1.0)[:, None]
+        return [self.sums[li] / denom for li in range(len(LAYERS))]
+
+    def _combined(self, means):
+        total = np.zeros((self.width * self.height, 3))
+        for img in means:
+            total += img
+        combined = np.ones((self.width * self.height, 4))
+        combined[:, :3] = total
+        return combined.reshape(self.height, self.width, 4).astype(np.float32)
+
+    def combined(self):
+        """The finished passes' Combined (H, W, 4) float32, row 0 = top, exactly
+        as `layers()["Combined"]` would give it now; a new array each call."""
+        return self._combined(self._means())
+
     def layers(self):
         """The finished passes' average: float32 images, row 0 = top."""
         h, w = self.height, self.width
-        denom = np.maximum(self.samples, 1.0)[:, None]
-        out = {}
-        total = np.zeros((h * w, 3))
-        for li, name in enumerate(LAYERS):
-            img = self.sums[li] / denom
-            total += img
-            out[name] = img.reshape(h, w, 3).astype(np.float32)
-        combined = np.ones((h * w, 4))
-        combined[:, :3] = total
-        out["Combined"] = combined.reshape(h, w, 4).astype(np.float32)
+        means = self._means()
+        out = {name: img.reshape(h, w, 3).astype(np.float32) for name, img in zip(LAYERS, means)}
+        out["Combined"] = self._combined(means)
         return out
+
+
+class PreviewThrottle:
+    """`render`'s `preview(image)` contract (core/render.py) for one render:
+    `after_pass(film)` hands `film.combined()` to `preview`, at most every
+    `every` seconds (PREVIEW_EVERY), the first time at once. Integrators call
+    it from the render's own thread before starting another pass, so the last
+    pass (the final result follows) gives no preview; it only reads the film."""
+
+    def __init__(self, preview, every=None):
+        self.preview = preview
+        self.every = PREVIEW_EVERY if every is None else every
+        self._last = -float("inf")
+        self.calls = 0
+
+    def after_pass(self, film):
+        if self.preview is None:
+            return
+        now = time.perf_counter()
+        if now - self._last < self.every:
+            return
+        self.preview(film.combined())
+        self.calls += 1
+        self._last = time.perf_counter()   # the preview's own cost counts as busy time

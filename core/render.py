@@ -1,12 +1,24 @@
 """The one entry point every front end uses (CLI, operators, RenderEngine).
 
-`render(scene, settings, progress=None, cancel=None) -> RenderResult`
+`render(scene, settings, progress=None, cancel=None, preview=None) -> RenderResult`
 
 - `progress(fraction, phase)` is called now and then with 0 <= fraction <= 1
   and a short phase name ("rendering"; the cache methods first report
   "placing records").
 - `cancel()` returns True when the work must stop; the core then raises
   `core.errors.Cancelled` within a second or two and writes nothing.
+- `preview(image)` shows a render in progress: `image` is the mean of the
+  progressive passes finished so far, Combined only, (H, W, 4) float32,
+  row 0 = top, as the final `layers["Combined"]` (a new array the callee may
+  keep). It is called from the thread that called `render` (never from the
+  core's worker threads, so it may touch a front end's UI), after a pass
+  when another one follows (the final result follows the last; a render of
+  one pass gives no preview), at most every `film.PREVIEW_EVERY` seconds.
+  "pt": after each pass of PASS_SPP samples (of 1 sample first with a time
+  budget); cache methods: between the passes of the rendering phase, none
+  while placing records. Previews only read the film: the layers are bit
+  for bit those of the same render without a preview. An exception it
+  raises ends the render and propagates.
 """
 
 from __future__ import annotations
@@ -110,15 +122,15 @@ class RenderResult:
         return self.layers["Combined"]
 
 
-def render(scene, settings=None, progress=None, cancel=None):
+def render(scene, settings=None, progress=None, cancel=None, preview=None):
     settings = settings or RenderSettings()
     settings.validate()
     if settings.method == "pt":
         from .integrators.path_tracer import render_pt
-        return render_pt(scene, settings, progress=progress, cancel=cancel)
+        return render_pt(scene, settings, progress=progress, cancel=cancel, preview=preview)
     if settings.method in CACHE_METHODS:
         from .integrators.cached import render_cached
-        return render_cached(scene, settings, progress=progress, cancel=cancel)
+        return render_cached(scene, settings, progress=progress, cancel=cancel, preview=preview)
     raise SceneError(f"method '{settings.method}' is not supported")
 
 

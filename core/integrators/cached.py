@@ -1,8 +1,10 @@
 """The cached renderer (issue 4): `cache1`, `cache2-iso`, `cache2-aniso`.
 
-`render_cached(scene, settings, progress=None, cancel=None) -> RenderResult`
+`render_cached(scene, settings, progress=None, cancel=None, preview=None) -> RenderResult`
 `place_records(scene, settings, progress=None, cancel=None) -> RenderResult`
 (phase 1 only: `records` and `stats`, no layers)
+`preview` (core/render.py) is called during phase 2 only, between its passes:
+placement has no image to show.
 
 What is cached and what is path traced. A camera ray (jittered in its pixel,
 box filter, as the path tracer's) is split at a distance t_tail:
@@ -63,7 +65,7 @@ import time
 import numpy as np
 
 from ..errors import Cancelled, SceneError
-from ..film import Film, PathAccumulator
+from ..film import Film, PathAccumulator, PreviewThrottle
 from ..interpolation import RadianceCache
 from ..placement import CACHES, Placer, resolve_params
 from ..render import RenderResult
@@ -366,7 +368,7 @@ class _Session:
 
     # ---- phase 2: render with the final caches (one index build, so a loaded
     # cache and a freshly placed one sum in the same order)
-    def render(self, cancel):
+    def render(self, cancel, preview=None):
         t0 = time.perf_counter()
         settings, plan, W, H = self.settings, self.plan, self.W, self.H
         seed = int(settings.seed) & 0xFFFFFFFF
@@ -376,6 +378,7 @@ class _Session:
         tracer, direct = self.tracer, self.direct
         self.direct_rays = self.queries = self.uncovered = 0
         film = Film(W, H)
+        previews = PreviewThrottle(preview)
         n_pix = W * H
         cov_sum = np.zeros((n_pix, 3))
         cov_cnt = np.zeros(n_pix)
@@ -387,6 +390,7 @@ class _Session:
             if pass_i != pass_now:
                 film.end_pass()
                 pass_now = pass_i
+                previews.after_pass(film)
             mb = self.marcher.batch(pass_i, b_i, s0, s1, m)
             N = len(mb.pixel)
             acc = PathAccumulator(N)
@@ -483,11 +487,11 @@ class _Session:
         return st
 
 
-def render_cached(scene, settings, progress=None, cancel=None):
+def render_cached(scene, settings, progress=None, cancel=None, preview=None):
     session = _Session(scene, settings, progress)
     try:
         session.place(cancel)
-        layers = session.render(cancel)
+        layers = session.render(cancel, preview)
     finally:
         session.close()
     result = RenderResult(layers=layers, stats=session.stats(), warnings=session.warnings,

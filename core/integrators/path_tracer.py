@@ -1,6 +1,8 @@
 """The reference renderer: an unbiased wavefront volumetric path tracer.
 
-`render_pt(scene, settings, progress=None, cancel=None) -> RenderResult`
+`render_pt(scene, settings, progress=None, cancel=None, preview=None) -> RenderResult`
+(`preview` as in core/render.py: the finished passes' Combined before each
+further pass, throttled)
 
 All paths of a batch advance together, one bounce per loop iteration, as
 NumPy arrays; finished paths are dropped (compaction) so each bounce only
@@ -89,7 +91,7 @@ import time
 import numpy as np
 
 from ..errors import Cancelled
-from ..film import Film, PathAccumulator
+from ..film import Film, PathAccumulator, PreviewThrottle
 from ..lights import LightSet
 from ..media import total_lengths, transmittance_rgb
 from ..render import RenderResult
@@ -789,7 +791,7 @@ def _run_pass(scene, settings, tracer, film, pass_i, m, W, H, batch, t_start, do
     return n_paths, False
 
 
-def render_pt(scene, settings, progress=None, cancel=None):
+def render_pt(scene, settings, progress=None, cancel=None, preview=None):
     t_start = time.perf_counter()
     W = max(1, int(round(scene.width * settings.resolution_scale)))
     H = max(1, int(round(scene.height * settings.resolution_scale)))
@@ -798,6 +800,7 @@ def render_pt(scene, settings, progress=None, cancel=None):
     film = Film(W, H)
     batch = max(1, int(settings.batch_pixels))
     last_progress = [0.0]
+    previews = PreviewThrottle(preview)
 
     def report(frac):
         if progress is None:
@@ -820,6 +823,8 @@ def render_pt(scene, settings, progress=None, cancel=None):
             m = _next_pass_spp(settings, done_spp, time.perf_counter() - t_start, spp_time)
             if m <= 0:
                 break
+            if pass_i >= 0:   # another pass follows: show the finished ones
+                previews.after_pass(film)
             pass_i += 1
             t_pass = time.perf_counter()
             n_paths, aborted = _run_pass(
