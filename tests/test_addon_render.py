@@ -107,7 +107,7 @@ def standin_core(monkeypatch):
     from volcache.core.errors import Cancelled
     calls = []
 
-    def fake(scene, settings=None, progress=None, cancel=None):
+    def fake(scene, settings=None, progress=None, cancel=None, preview=None):
         settings.validate()
         calls.append(dict(scene=scene, settings=settings, progress=progress, cancel=cancel))
         for f in (0.0, 0.5, 1.0):

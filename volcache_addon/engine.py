@@ -2,9 +2,11 @@
 
 Blender calls `render(depsgraph)` with the RENDER-mode depsgraph (render
 subdivision levels, render visibility). The engine exports it, hands it to
-`core.render.render` with a progress callable and `test_break` as the cancel
-callable, and copies the core's layers into the Render Result (Combined plus
-the Surface / VolumeSingle / VolumeMultiple passes).
+`core.render.render` with a progress callable, a preview callable and
+`test_break` as the cancel callable, and copies the core's layers into the
+Render Result (Combined plus the Surface / VolumeSingle / VolumeMultiple
+passes). While rendering, each preview (the Combined of the passes finished
+so far) fills the Render Result's Combined, as Cycles' progressive display.
 
 Nothing here raises into Blender: a user mistake (SceneError) becomes
 `report({'ERROR'})` + `error_set()`, which Blender shows in the render window
@@ -12,7 +14,6 @@ and which makes `bpy.ops.render.render` raise RuntimeError with the message
 in scripts; Esc (`test_break`) ends the render quietly with no result.
 """
 
-import inspect
 import threading
 import time
 import traceback
@@ -22,6 +23,8 @@ import bpy
 from ..core import render as core_render
 from ..core.errors import Cancelled, SceneError
 from . import properties, result_image
+
+IMAGE_EVERY = 0.5   # seconds between Render Result updates from previews
 
 
 def _export_scene(depsgraph, scene):
@@ -33,12 +36,12 @@ def _export_scene(depsgraph, scene):
 
 
 class ProgressRelay:
-    """A `progress(fraction, phase, ...)` for the core that forwards to Blender
-    only from the thread that created it (bpy is not thread-safe) and not more
-    often than `interval` seconds, except for phase changes.
-
-    If the core ever passes a partial image (third positional argument or
-    `image=`), it is handed to `on_image`."""
+    """The core's `progress(fraction, phase)` and `preview(image)` (the
+    method `preview`) for Blender: both forward only from the thread that
+    created the relay (bpy is not thread-safe), progress not more often than
+    `interval` seconds except for phase changes, images to `on_image` not
+    more often than `image_interval` seconds. `relay(f, phase, image=img)`
+    is progress and preview at once."""
 
     def __init__(self, on_progress, on_image=None, interval=0.2, image_interval=0.5):
         self.on_progress = on_progress
@@ -51,7 +54,7 @@ class ProgressRelay:
         self._last = 0.0
         self._last_image = -float("inf")
 
-    def __call__(self, fraction, phase="rendering", *args, **kw):
+    def __call__(self, fraction, phase="rendering", image=None):
         self.fraction = float(min(max(fraction, 0.0), 1.0))
         changed = phase != self.phase
         self.phase = phase
@@ -61,9 +64,14 @@ class ProgressRelay:
         if changed or now - self._last >= self.interval or self.fraction >= 1.0:
             self._last = now
             self.on_progress(self.fraction, self.phase)
-        image = kw.get("image", args[0] if args else None)
-        if (image is not None and self.on_image is not None
-                and now - self._last_image >= self.image_interval):
+        if image is not None:
+            self.preview(image)
+
+    def preview(self, image):
+        if threading.get_ident() != self.thread or self.on_image is None:
+            return
+        now = time.monotonic()
+        if now - self._last_image >= self.image_interval:
             self._last_image = now
             self.on_image(image)
 
@@ -136,15 +144,11 @@ class VolCacheRenderEngine(bpy.types.RenderEngine):
             except (ValueError, TypeError):
                 pass  # a preview of another shape: ignore, the final image follows
 
-        relay = ProgressRelay(on_progress, on_image)
+        relay = ProgressRelay(on_progress, on_image, image_interval=IMAGE_EVERY)
         relay(0.0, "rendering")
-        kw = {}
-        # The core's contract has no partial images yet; should `render` grow a
-        # `preview(image)` callable, the Render Result fills in as passes end.
-        if "preview" in inspect.signature(core_render.render).parameters:
-            kw["preview"] = lambda image: relay(relay.fraction, relay.phase, image=image)
         t0 = time.perf_counter()
-        out = core_render.render(scene, settings, progress=relay, cancel=self.test_break, **kw)
+        out = core_render.render(scene, settings, progress=relay, cancel=self.test_break,
+                                 preview=relay.preview)
         result_image.fill_render_result(result, self._crop(out.layers, result, bl_scene))
         self._open_result = None
         self.end_result(result)
