@@ -12,11 +12,7 @@ from .render import show_record_dict
 
 def load_cache(path):
     """`core.records.load_cache` with user-facing errors."""
-    try:
-        from ..core.records import load_cache as _load
-    except ImportError:
-        raise SceneError("Show Records needs the cache methods, which are not available "
-                         "yet in this version of VolCache") from None
+    from ..core.records import load_cache as _load
     if not os.path.isfile(path):
         raise SceneError(f"VolCache: no cache file at '{path}'; build the cache first "
                          "(Build Cache) or set Cache File")

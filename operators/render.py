@@ -269,11 +269,6 @@ class VOLCACHE_OT_build_cache(bpy.types.Operator):
 
     def execute(self, context):
         props = context.scene.volcache
-        if not properties.cache_methods_available():
-            self.report({'ERROR'}, "Build Cache needs the cache methods (first-order and "
-                                   "second-order caches), which are not available yet in "
-                                   "this version of VolCache")
-            return {'CANCELLED'}
         if props.method not in properties.CACHE_METHODS:
             self.report({'ERROR'}, "Build Cache needs a cache method: choose one of the "
                                    "cache methods in Render Properties > VolCache > Method")
