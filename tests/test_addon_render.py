@@ -233,7 +233,7 @@ def test_unavailable_method_is_refused_by_engine_and_operator(registered, standi
         bpy.ops.render.render(write_still=True)
     with pytest.raises(RuntimeError, match="not available yet"):
         bpy.ops.volcache.render(filepath=str(tmp_path / "o.exr"))
-    with pytest.raises(RuntimeError, match="needs the cache methods"):
+    with pytest.raises(RuntimeError, match="not available yet"):
         bpy.ops.volcache.build_cache()
     assert not os.listdir(tmp_path) and standin_core == []
 
