@@ -104,7 +104,6 @@ class PreviewThrottle:
         self.preview = preview
         self.every = PREVIEW_EVERY if every is None else every
         self._last = -float("inf")
-        self.calls = 0
 
     def after_pass(self, film):
         if self.preview is None:
@@ -113,5 +112,5 @@ class PreviewThrottle:
         if now - self._last < self.every:
             return
         self.preview(film.combined())
-        self.calls += 1
-        self._last = time.perf_counter()   # the preview's own cost counts as busy time
+        # from the end of the call: a slow front end still leaves `every` s to render
+        self._last = time.perf_counter()
