@@ -146,10 +146,12 @@ def _annotations():
                         "sphere Empty shaped like its valid region (collections "
                         "'VolCache Single' and 'VolCache Multiple')"),
         "max_records": IntProperty(
-            name="Max Empties", default=5000, min=1, max=1_000_000, soft_min=10,
+            name="Max Empties", default=2500, min=1, max=1_000_000, soft_min=10,
             soft_max=50_000,
             description="Most Empties to create per cache. Above this an evenly "
-                        "drawn subset of the records is shown"),
+                        "drawn subset of the records is shown. Blender's object "
+                        "deletion slows with the square of the count: 2 x 2,500 "
+                        "Empties clear in about 0.2 s, 2 x 5,000 in about 0.8 s"),
     }
 
 

@@ -111,7 +111,7 @@ def show_records(scene, kind, records, max_count):
 
     Empties left from an earlier run are reused and only the surplus is
     deleted: Blender's object deletion grows with the square of the count
-    (5,000 in 0.2 s, 10,000 in 1 s, 20,000 in 10 s here), creation and
+    (5,000 in 0.2 s, 10,000 in 1 s, 20,000 in 10 s here; bench/bench_empties.py),
     transforms do not. The k-th Empty is named `<prefix>.<k>` and carries the
     index of its record in the custom property `volcache_index`."""
     if kind not in COLLECTIONS:
