@@ -1,42 +1,60 @@
-"""The cache methods against a converged path-traced reference, per sample scene.
+"""The cache methods, our path tracer and Cycles against a converged Cycles
+reference, per sample scene: the paper's comparison table.
 
-    .venv/bin/python bench/bench_cache.py                 # 100x75 (25%), all scenes
-    .venv/bin/python bench/bench_cache.py --full          # 400x300
-    .venv/bin/python bench/bench_cache.py statues --eps 0.25,0.75 0.02,0.1
+    .venv/bin/python bench/bench_cache.py                       # 100x75 (25%), all scenes
+    .venv/bin/python bench/bench_cache.py statues patio --full  # 400x300, as the README's table
+    .venv/bin/python bench/bench_cache.py statues --eps 0.25,0.75 0.1,0.3 --tol 0.5,1.5
 
-For each scene: a reference rendered by our path tracer at --ref-spp samples
-per pixel (cached under bench/refs/, which git ignores, keyed by scene,
-resolution, spp and seed), then one row per run:
+For each scene:
+1. the reference: Cycles (CPU, box filter of one pixel, no denoising,
+   adaptive sampling or clamping: tests/conftest.py's conventions) at
+   --ref-spp, as two halves of different seeds, kept under bench/refs/ (git
+   ignores it) keyed by scene, resolution, spp and seed and re-used; the
+   difference of the halves estimates the reference's own error, printed;
+2. one row per run: method | eps or tol (single, multiple) | seconds
+   (placing + rendering) | records (single/multiple) | RMSE | relMSE | mean
+   ratio, of Combined and of the volume light (our VolumeSingle +
+   VolumeMultiple against Cycles' Volume Direct + Volume Indirect passes:
+   what the caches replace; the cache methods path-trace surfaces at --spp);
+   runs: cache2-aniso and cache2-iso at each --eps pair (integrated errors in
+   units of (diagonal / 10)^3, core/placement.py), cache1 at each --tol pair
+   (Jarosz 2008: R = tol L / |grad L|);
+3. Cycles given the wall time of each cache2-aniso and cache1 run
+   (`cycles.time_limit`, wall-clock measured around it too), and with
+   --pt-equal-time our path tracer given the same time (`time_budget`);
+4. equal error: where each cache1 run's Combined RMSE falls on the
+   cache2-aniso runs' curve (log-log interpolation between the two runs that
+   bracket it; outside them the row says so), the records and seconds
+   cache2-aniso needs there and their ratios to cache1's (the paper's targets:
+   <= 0.6x records, <= 0.7x time), and the RMSE ratio of each cache2-aniso run
+   to Cycles at equal time (target <= 0.5);
+5. with matplotlib (requirements-dev.txt), figures in docs/figures/:
+   cache_error_time_<scene>.png (Combined RMSE against seconds, every
+   method) and cache_records_<scene>.png (top views of the records of the
+   first cache2-aniso and cache1 runs, single and multiple scattering: each
+   record's valid region projected on the ground plane).
 
-    method | eps (single, multiple) | seconds (placing + rendering) | records
-    (single/multiple) | RMSE | relMSE | mean ratio, of Combined and of the
-    volume layers (VolumeSingle + VolumeMultiple: what the caches replace;
-    the cache methods path-trace surfaces at only --spp samples)
-
-for cache2-aniso and cache2-iso at each --eps pair (integrated errors in units
-of (diagonal / 10)^3, core/placement.py) and cache1 at each --tol pair (Jarosz
-2008 tolerances: R = tol L / |grad L|; finer ones than 0.25 place tens of
-thousands of records at 100x75), and the path tracer given the same wall
-time as the cache2-aniso run at each eps and the cache1 run at each tol
-("pt = time of ..."). RMSE is over all
-pixels and channels of Combined; relMSE = mean((x - r)^2 / (r^2 + (0.01 m)^2))
-with m the reference's mean (the 0.01 m keeps black pixels from dominating);
-mean ratio = image mean / reference mean. The reference's own error is
-estimated from the difference of its two half-spp seeds and printed with it:
-the path tracer's figures at equal time sit on that floor when it runs about
-as many samples as the reference.
-
-Timings are wall-clock on whatever the machine is doing (the development
-machine has 2 shared cores); `--threads` is passed to every render.
+RMSE is over all pixels and the RGB channels; relMSE = mean((x - r)^2 /
+(r^2 + (0.01 m)^2)) with m the reference's mean (the 0.01 m keeps black
+pixels from dominating); mean ratio = image mean / reference mean;
+RMSE-ref = sqrt(RMSE^2 - e^2) with e the reference's own error, the
+estimate of the error against the true image that the ratios, the equal-error
+interpolation and the figure use. Rows are
+also written as JSON (--json). Timings are wall-clock with --threads threads
+for every renderer on whatever else the machine is doing.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
+import tempfile
 import time
+
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="volcache-bench-"))
 
 import numpy as np
 
@@ -44,7 +62,9 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 SAMPLES = ROOT / "sample_blends"
 REFS = HERE / "refs"
+FIGURES = ROOT / "docs" / "figures"
 SCENES = ("fog_box", "statues", "patio", "world_fog")
+KEYS = ("Combined", "Volume")
 
 
 def _import():
@@ -57,41 +77,159 @@ def _import():
     return RenderSettings, render, load_blend
 
 
-LAYER_KEYS = ("Combined", "Volume")
-
-
-def _split(layers):
-    """Combined RGB and the volume layers' sum (what the caches replace)."""
+def _ours(layers):
     return {"Combined": layers["Combined"][..., :3].astype(np.float64),
             "Volume": (layers["VolumeSingle"] + layers["VolumeMultiple"]).astype(np.float64)}
 
 
-def reference(name, scene, settings_cls, render, scale, spp, seed, threads):
-    """Our path tracer at `spp` (two half-spp seeds), cached on disk: per
-    image key (Combined, Volume) the two halves."""
-    W, H = int(round(scene.width * scale)), int(round(scene.height * scale))
-    key = f"{name}_{W}x{H}_{spp}spp_seed{seed}_layers"
-    path = REFS / f"{key}.npz"
+def _read_cycles_exr(path):
+    """Combined RGB and Volume Direct + Indirect of a Cycles multilayer EXR
+    (Blender 5 writes one part per pass: read them all)."""
+    import OpenEXR
+    ch = {}
+    with OpenEXR.File(str(path)) as f:
+        for p in f.parts:
+            for name, c in p.channels.items():
+                ch[name.split(".", 1)[-1]] = np.asarray(c.pixels, np.float64)
+    return {"Combined": ch["Combined"][..., :3],
+            "Volume": ch["Volume Direct"][..., :3] + ch["Volume Indirect"][..., :3]}
+
+
+def cycles(blend, scale, threads, seed, spp=None, time_limit=None):
+    """One Cycles render of `blend` (the reference conventions); returns
+    (images, wall seconds)."""
+    import bpy
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    sc, vl = bpy.context.scene, bpy.context.view_layer
+    sc.render.engine = "CYCLES"
+    sc.render.resolution_percentage = int(round(100 * scale))
+    c = sc.cycles
+    c.device, c.seed = "CPU", seed
+    c.use_denoising = c.use_adaptive_sampling = False
+    c.sample_clamp_direct = c.sample_clamp_indirect = 0
+    c.pixel_filter_type, c.filter_width = "BOX", 1.0
+    if time_limit is not None:
+        c.samples, c.time_limit = 1 << 24, float(time_limit)
+    else:
+        c.samples, c.time_limit = int(spp), 0.0
+    if threads:
+        sc.render.threads_mode, sc.render.threads = "FIXED", threads
+    vl.cycles.use_pass_volume_direct = vl.cycles.use_pass_volume_indirect = True
+    ims = sc.render.image_settings
+    ims.media_type = "MULTI_LAYER_IMAGE"
+    ims.file_format, ims.color_depth = "OPEN_EXR_MULTILAYER", "32"
+    with tempfile.TemporaryDirectory() as tmp:
+        sc.render.filepath = os.path.join(tmp, "cycles.exr")
+        t = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        sec = time.perf_counter() - t
+        return _read_cycles_exr(sc.render.filepath), sec
+
+
+def reference(name, scale, spp, seed, threads):
+    """Cycles at `spp` as two halves of spp/2 with seeds `seed`, `seed + 1`,
+    cached on disk: {key: (half a, half b)}, seconds."""
+    blend = SAMPLES / f"{name}.blend"
+    path = REFS / f"{name}_{int(round(100 * scale))}pct_cycles{spp}spp_seed{seed}.npz"
     if path.exists():
         z = np.load(path)
-        return {k: (z[k + "_a"], z[k + "_b"]) for k in LAYER_KEYS}, float(z["seconds"])
-    t = time.perf_counter()
-    halves = [_split(render(scene, settings_cls(method="pt", spp=spp // 2, seed=seed + k,
-                                                threads=threads, resolution_scale=scale)).layers)
-              for k in (0, 1)]
-    sec = time.perf_counter() - t
+        return {k: (z[k + "_a"], z[k + "_b"]) for k in KEYS}, float(z["seconds"])
+    halves, sec = [], 0.0
+    for k in (0, 1):
+        img, s = cycles(blend, scale, threads, seed + k, spp=spp // 2)
+        halves.append(img)
+        sec += s
     REFS.mkdir(exist_ok=True)
-    out = {f"{k}_{h}": halves[i][k] for k in LAYER_KEYS for i, h in enumerate("ab")}
-    np.savez_compressed(path, seconds=sec, **out)
-    return {k: (halves[0][k], halves[1][k]) for k in LAYER_KEYS}, sec
+    np.savez_compressed(path, seconds=sec,
+                        **{f"{k}_{h}": halves[i][k] for k in KEYS for i, h in enumerate("ab")})
+    return {k: (halves[0][k], halves[1][k]) for k in KEYS}, sec
 
 
-def errors(img, ref):
+def errors(img, ref, floor=0.0):
+    """(RMSE, relMSE, mean ratio, RMSE less the reference's own error): the
+    reference's noise adds its variance to the mean square error of anything
+    independent of it, so sqrt(RMSE^2 - floor^2) estimates the error against
+    the true image; the ratios below use it."""
     x, r = img.astype(np.float64), ref.astype(np.float64)
     m = r.mean()
-    rmse = float(np.sqrt(np.mean((x - r) ** 2)))
+    mse = float(np.mean((x - r) ** 2))
     relmse = float(np.mean((x - r) ** 2 / (r * r + (0.01 * m) ** 2)))
-    return rmse, relmse, float(x.mean() / m)
+    return (float(np.sqrt(mse)), relmse, float(x.mean() / m),
+            float(np.sqrt(max(mse - floor * floor, 0.0))))
+
+
+def _interp_at(rmse, runs, field):
+    """`field` of the cache2-aniso curve at Combined RMSE `rmse` (log-log
+    between the two runs that bracket it), or None outside them."""
+    pts = sorted((r["errors"]["Combined"][3], r[field]) for r in runs)
+    for (e0, v0), (e1, v1) in zip(pts, pts[1:]):
+        if e0 <= rmse <= e1 and e1 > e0:
+            t = (np.log(rmse) - np.log(e0)) / (np.log(e1) - np.log(e0))
+            return float(np.exp((1 - t) * np.log(v0) + t * np.log(v1)))
+    return None
+
+
+def _label(row):
+    if row["method"] in ("cycles", "pt"):
+        return f"{row['method']} = time of {row['equal_time_to']}"
+    kind = "tol" if row["method"] == "cache1" else "eps"
+    return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}"
+
+
+def figures(name, rows, records):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.collections import EllipseCollection
+    except ImportError:
+        print("(matplotlib not installed: no figures; pip install -r requirements-dev.txt)")
+        return
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for method, style in (("cycles", "k--o"), ("pt", "k:s"), ("cache1", "C0-^"),
+                          ("cache2-iso", "C1-v"), ("cache2-aniso", "C3-D")):
+        pts = sorted((r["seconds"], r["errors"]["Combined"][3]) for r in rows
+                     if r["method"] == method)
+        if pts:
+            ax.loglog(*zip(*pts), style, label=method)
+    ax.set_xlabel("seconds (wall clock)")
+    ax.set_ylabel("RMSE of Combined (less the reference's own)")
+    ax.set_title(f"{name}: error against time")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(FIGURES / f"cache_error_time_{name}.png", dpi=110)
+    plt.close(fig)
+
+    if not records:
+        return
+    fig, axes = plt.subplots(len(records), 2, figsize=(9, 4.3 * len(records)), squeeze=False)
+    for row_i, (label, recs) in enumerate(records):
+        for col, cache in enumerate(("single", "multiple")):
+            ax = axes[row_i, col]
+            r = recs[cache]
+            n = len(r.radii)
+            if n:
+                # the orthographic shadow of the ellipsoid {x: x^T M^-1 x <= 1},
+                # M = A diag(r^2) A^T, on the ground plane is the ellipse of
+                # M's upper-left 2x2 block
+                M = np.einsum("nij,nj,nkj->nik", r.axes, r.radii ** 2, r.axes)[:, :2, :2]
+                w, v = np.linalg.eigh(M)
+                w = np.sqrt(np.maximum(w, 0))
+                ang = np.degrees(np.arctan2(v[:, 1, 1], v[:, 0, 1]))
+                ec = EllipseCollection(2 * w[:, 1], 2 * w[:, 0], ang, units="xy",
+                                       offsets=r.position[:, :2], offset_transform=ax.transData,
+                                       facecolors="none", edgecolors="C3", linewidths=0.3,
+                                       alpha=0.35)
+                ax.add_collection(ec)
+                ax.plot(r.position[:, 0], r.position[:, 1], ",", color="k")
+                ax.autoscale_view()
+            ax.set_aspect("equal")
+            ax.set_title(f"{label}: {cache} scattering, {n} records", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(FIGURES / f"cache_records_{name}.png", dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None):
@@ -99,16 +237,22 @@ def main(argv=None):
     ap.add_argument("scenes", nargs="*", default=list(SCENES), help=f"of {', '.join(SCENES)}")
     ap.add_argument("--full", action="store_true", help="400x300 instead of 100x75")
     ap.add_argument("--scale", type=float, default=None, help="resolution scale (default 0.25)")
-    ap.add_argument("--eps", nargs="+", default=["0.25,0.75", "0.02,0.1"],
-                    help="eps_single,eps_multiple pairs (default: the add-on's 0.25,0.75 and 0.02,0.1)")
-    ap.add_argument("--tol", nargs="*", default=["0.5,1.5", "0.25,0.75"],
-                    help="cache1 tolerance pairs (default: 0.5,1.5 and Jarosz 2008's 0.25,0.75)")
+    ap.add_argument("--eps", nargs="+", default=["0.25,0.75", "0.1,0.3"],
+                    help="cache2 eps_single,eps_multiple pairs (default: the add-on's 0.25,0.75 and 0.1,0.3)")
+    ap.add_argument("--tol", nargs="*", default=["0.5,1.5"],
+                    help="cache1 tolerance pairs (default 0.5,1.5; Jarosz 2008's 0.25,0.75 "
+                         "places tens of thousands of records)")
     ap.add_argument("--methods", default="cache2-aniso,cache2-iso,cache1")
+    ap.add_argument("--iso-eps", type=int, default=1,
+                    help="cache2-iso at only the first N --eps pairs (default 1)")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the cache runs")
     ap.add_argument("--directions", type=int, default=256, help="directions per record")
-    ap.add_argument("--ref-spp", type=int, default=4096)
+    ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
+    ap.add_argument("--pt-equal-time", action="store_true",
+                    help="also our path tracer at the time of each cache2-aniso and cache1 run")
+    ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),
                     help="also write the rows here (default under bench/refs/)")
     args = ap.parse_args(argv)
@@ -117,34 +261,45 @@ def main(argv=None):
     eps = [tuple(float(v) for v in e.split(",")) for e in args.eps]
     tol = [tuple(float(v) for v in e.split(",")) for e in args.tol]
     methods = [m for m in args.methods.split(",") if m]
-    runs = [(m, e) for e in eps for m in methods if m != "cache1"]
+    runs = []
+    for i, e in enumerate(eps):
+        runs += [(m, e) for m in methods
+                 if m == "cache2-aniso" or (m == "cache2-iso" and i < args.iso_eps)]
     if "cache1" in methods:
         runs += [("cache1", t) for t in tol]
     rows = []
-    for name in args.scenes:
-        scene = load_blend(str(SAMPLES / f"{name}.blend"))
-        halves, rsec = reference(name, scene, settings_cls, render, scale, args.ref_spp,
-                                 1000 + args.seed, args.threads)
-        ref = {k: 0.5 * (a + b) for k, (a, b) in halves.items()}
-        # the error of the reference itself: half the difference of its halves
-        ref_rmse = {k: float(np.sqrt(np.mean((a - b) ** 2)) / 2) for k, (a, b) in halves.items()}
-        H, W = ref["Combined"].shape[:2]
-        print(f"\n{name} {W}x{H}: reference pt {args.ref_spp} spp ({rsec:.0f} s), its own RMSE "
-              f"~{ref_rmse['Combined']:.1e} (volume ~{ref_rmse['Volume']:.1e}), mean "
-              f"{ref['Combined'].mean():.4g}", flush=True)
-        print(f"{'method':<28} {'seconds':>16} {'records s/m':>13} {'RMSE':>9} {'relMSE':>9} "
-              f"{'mean':>6} | volume: {'RMSE':>9} {'relMSE':>9} {'mean':>6}")
 
-        def measure(r):
-            out = {}
-            for k, img in _split(r.layers).items():
-                out[k] = errors(img, ref[k])
-            return out
+    def dump():
+        if args.json:
+            pathlib.Path(args.json).parent.mkdir(exist_ok=True)
+            with open(args.json, "w") as f:
+                json.dump(rows, f, indent=1)
+
+    for name in args.scenes:
+        halves, rsec = reference(name, scale, args.ref_spp, 1000 + args.seed, args.threads)
+        ref = {k: 0.5 * (a + b) for k, (a, b) in halves.items()}
+        ref_rmse = {k: float(np.sqrt(np.mean((a - b) ** 2)) / 2) for k, (a, b) in halves.items()}
+        scene = load_blend(str(SAMPLES / f"{name}.blend"))
+        H, W = ref["Combined"].shape[:2]
+        print(f"\n{name} {W}x{H}: reference Cycles {args.ref_spp} spp ({rsec:.0f} s), its own "
+              f"RMSE ~{ref_rmse['Combined']:.1e} (volume ~{ref_rmse['Volume']:.1e}), mean "
+              f"{ref['Combined'].mean():.4g}", flush=True)
+        print(f"{'method':<34} {'seconds':>16} {'records s/m':>13} {'RMSE':>9} {'RMSE-ref':>9} "
+              f"{'relMSE':>9} {'mean':>6} | volume: {'RMSE':>9} {'RMSE-ref':>9} {'relMSE':>9} "
+              f"{'mean':>6}", flush=True)
+
+        def measure(imgs):
+            return {k: errors(imgs[k], ref[k], ref_rmse[k]) for k in KEYS}
 
         def cols(e):
-            return (f"{e['Combined'][0]:9.2e} {e['Combined'][1]:9.2e} {e['Combined'][2]:6.3f} | "
-                    f"        {e['Volume'][0]:9.2e} {e['Volume'][1]:9.2e} {e['Volume'][2]:6.3f}")
+            return (f"{e['Combined'][0]:9.2e} {e['Combined'][3]:9.2e} {e['Combined'][1]:9.2e} "
+                    f"{e['Combined'][2]:6.3f} | {e['Volume'][0]:9.2e} {e['Volume'][3]:9.2e} "
+                    f"{e['Volume'][1]:9.2e} {e['Volume'][2]:6.3f}")
 
+        base = dict(scene=name, width=W, height=H, threads=args.threads,
+                    reference=dict(renderer="cycles", spp=args.ref_spp, seconds=rsec,
+                                   own_rmse=ref_rmse))
+        scene_rows, records = [], []
         for method, (es, em) in runs:
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
@@ -153,30 +308,72 @@ def main(argv=None):
             r = render(scene, s)
             sec = time.perf_counter() - t
             st = r.stats
-            e = measure(r)
-            rows.append(dict(scene=name, width=W, height=H, method=method, eps=[es, em],
-                             spp=args.spp, seconds=sec, placing=st["time_placing"],
-                             rendering=st["time_rendering"], records=st["records"],
-                             errors=e, cache_queries=st["cache_queries"]))
-            label = f"{method} {'tol' if method == 'cache1' else 'eps'}={es:g},{em:g}"
-            print(f"{label:<28} {sec:7.1f} ({st['time_placing']:5.1f}+{st['time_rendering']:4.1f})"
-                  f" {st['records']['single']:6d}/{st['records']['multiple']:<6d} {cols(e)}",
-                  flush=True)
+            row = dict(base, method=method, eps=[es, em], spp=args.spp,
+                       directions=args.directions, seconds=sec, placing=st["time_placing"],
+                       rendering=st["time_rendering"], records=st["records"],
+                       records_total=sum(st["records"].values()),
+                       cache_queries=st["cache_queries"], errors=measure(_ours(r.layers)))
+            rows.append(row)
+            scene_rows.append(row)
+            if method in ("cache2-aniso", "cache1") and not any(m == method for m, _ in records):
+                records.append((_label(row), r.records))
+            print(f"{_label(row):<34} {sec:7.1f} ({st['time_placing']:5.1f}+"
+                  f"{st['time_rendering']:5.1f}) {st['records']['single']:6d}/"
+                  f"{st['records']['multiple']:<6d} {cols(row['errors'])}", flush=True)
+            dump()
             if method not in ("cache2-aniso", "cache1"):
                 continue
-            t = time.perf_counter()
-            r = render(scene, settings_cls(method="pt", time_budget=sec, seed=args.seed,
-                                           threads=args.threads, resolution_scale=scale))
-            psec = time.perf_counter() - t
-            e = measure(r)
-            rows.append(dict(scene=name, width=W, height=H, method="pt", equal_time_to=label,
-                             seconds=psec, spp=r.stats["spp"], errors=e))
-            print(f"{'pt = time of ' + method[:6]:<28} {psec:7.1f} ({r.stats['spp']:5d} spp)  "
-                  f"{'-':>13} {cols(e)}", flush=True)
-    if args.json:
-        pathlib.Path(args.json).parent.mkdir(exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+            img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
+                               time_limit=sec)
+            crow = dict(base, method="cycles", equal_time_to=_label(row), seconds=csec,
+                        errors=measure(img))
+            rows.append(crow)
+            scene_rows.append(crow)
+            print(f"{_label(crow):<34} {csec:7.1f} {'':>27} {cols(crow['errors'])}", flush=True)
+            if args.pt_equal_time:
+                t = time.perf_counter()
+                p = render(scene, settings_cls(method="pt", time_budget=sec, seed=args.seed,
+                                               threads=args.threads, resolution_scale=scale))
+                psec = time.perf_counter() - t
+                prow = dict(base, method="pt", equal_time_to=_label(row), seconds=psec,
+                            spp=p.stats["spp"], errors=measure(_ours(p.layers)))
+                rows.append(prow)
+                scene_rows.append(prow)
+                print(f"{_label(prow):<34} {psec:7.1f} ({p.stats['spp']:5d} spp) {'':>13} "
+                      f"{cols(prow['errors'])}", flush=True)
+            dump()
+
+        aniso = [r for r in scene_rows if r["method"] == "cache2-aniso"]
+        print(f"{name}: equal error and equal time (targets: records <= 0.6x, time <= 0.7x "
+              f"of cache1 at its RMSE; RMSE <= 0.5x Cycles at equal time)")
+        for r1 in (r for r in scene_rows if r["method"] == "cache1"):
+            e1 = r1["errors"]["Combined"][3]
+            n2, s2 = _interp_at(e1, aniso, "records_total"), _interp_at(e1, aniso, "seconds")
+            if n2 is None:
+                span = ", ".join(f"{r['errors']['Combined'][3]:.2e}" for r in aniso)
+                print(f"  {_label(r1)} RMSE {e1:.2e}: outside the cache2-aniso runs' RMSEs ({span})")
+                continue
+            r1["equal_error"] = dict(aniso_records=n2, aniso_seconds=s2,
+                                     records_ratio=n2 / r1["records_total"],
+                                     time_ratio=s2 / r1["seconds"])
+            print(f"  at {_label(r1)}'s RMSE {e1:.2e}: cache2-aniso needs {n2:.0f} records "
+                  f"({n2 / r1['records_total']:.2f}x its {r1['records_total']}) and {s2:.0f} s "
+                  f"({s2 / r1['seconds']:.2f}x its {r1['seconds']:.0f} s)")
+        for r2 in aniso:
+            c = next((r for r in scene_rows if r["method"] == "cycles"
+                      and r["equal_time_to"] == _label(r2)), None)
+            if c is not None and c["errors"]["Combined"][3] <= 0:
+                print(f"  {_label(r2)}: Cycles at equal time is within the reference's own "
+                      f"noise: use a reference of more samples (--ref-spp)")
+            elif c is not None:
+                ratio = r2["errors"]["Combined"][3] / max(c["errors"]["Combined"][3], 1e-30)
+                r2["rmse_ratio_to_cycles_equal_time"] = ratio
+                vratio = r2["errors"]["Volume"][3] / max(c["errors"]["Volume"][3], 1e-30)
+                print(f"  {_label(r2)}: RMSE {ratio:.2f}x Cycles' at equal time "
+                      f"({r2['seconds']:.0f} s; volume light {vratio:.2f}x)")
+        dump()
+        if not args.no_figures:
+            figures(name, scene_rows, records)
     return 0
 
 
