@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .derivatives.radial import RadialGrid
+from .derivatives.radial import RadialGrid, matmul_rows
 from .derivatives.solid_angle import triangle_solid_angle_rows
 
 FOUR_PI = 4.0 * np.pi
@@ -207,7 +207,7 @@ def _product_sums(P, p_idx, om, gom, hom, u, r, layers, far, want_hess=True):
             for i, p in enumerate(p_idx[starts]):
                 sl = slice(bounds[i], bounds[i + 1])
                 for cf, (lo, hi) in zip(coefs, spans):
-                    S[p, :, lo:hi] = cf[:, sl] @ geo[lo:hi, sl].T
+                    S[p, :, lo:hi] = matmul_rows(cf[:, sl], geo[lo:hi, sl].T)
         else:
             X = np.empty((C, geo.shape[0], len(r)))
             for cf, (lo, hi) in zip(coefs, spans):
@@ -268,16 +268,17 @@ def cell_sums(rg, P, p_idx, m, dist, first, layers, want_hess=True, stats=None, 
                          np.zeros(len(m), bool) if far is None else far, want_hess)
 
 
-def _farthest(r, tri):
+def _farthest(r, cols):
     """(P, M) index of each triangle's vertex farthest from x0 (the first of
-    equal ones, as argmax), from the vertices' distances r (P, N)."""
-    t0, t1, t2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    best = r[:, t0]
-    r1 = r[:, t1]
+    equal ones, as argmax), from the vertices' distances r (P, N); cols the
+    triangles' three slot columns (contiguous, `RadialGrid.tri_cols`)."""
+    t0, t1, t2 = cols
+    best = np.take(r, t0, axis=1)
+    r1 = np.take(r, t1, axis=1)
     m = r1 > best
     v = np.where(m, t1, t0)
     best = np.where(m, r1, best)
-    return np.where(r[:, t2] > best, t2, v)
+    return np.where(np.take(r, t2, axis=1) > best, t2, v)
 
 
 def _nonzero_rows(val):
@@ -311,8 +312,9 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
     P, N = r.shape
     tri = rg.triangles
     M = len(tri)
-    vr = _farthest(r, rg.tri32)                                       # (P, M)
+    vr = _farthest(r, rg.tri_cols)                                    # (P, M)
     pi = np.arange(P)[:, None]
+    node = (pi * N + vr).reshape(-1)                                  # far vertex, flat
     keep = np.zeros(vr.shape, bool)
     masks = []
     for layer in layers:
@@ -323,7 +325,7 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
         else:   # h - 1/σ ∝ e^(-σr): nothing from optically far end points
             sr = r * sigma[sigma > 0].min(initial=np.inf)
             nzn &= ~far & (sr < H_SKIP_DEPTH)
-        nz = nzn[pi, vr]
+        nz = np.take(nzn.reshape(-1), node).reshape(P, M)
         if len(layer) > 4 and layer[4] is not None:
             nz &= layer[4]
         masks.append(nz)
@@ -347,14 +349,13 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
     rn = np.maximum(r, 1e-300).reshape(-1)
     farf = far.reshape(-1)
     u = rg.directions                                                 # (N, 3), grid frame
-    node = (pi * N + vr).reshape(-1)
     gtri = None
     if want_hess:
         # each triangle's ∇Ω = Σ_edges λ ĉ (component rows (3, P M)), for the u ∇Ωᵀ term
-        at = [a[:, rg.tri32[:, k]] for k in range(3)]
+        at = [np.take(a, c_, axis=1) for c_ in rg.tri_cols]
         lam = [at[0] + at[1], at[1] + at[2], at[2] + at[0]]
-        tc = rg.tchat
-        gtri = [(lam[0] * tc[:, 0, i] + lam[1] * tc[:, 1, i] + lam[2] * tc[:, 2, i]).reshape(-1)
+        tc = rg.tchat_rows                                            # (3 comps, 3 edges, M)
+        gtri = [(lam[0] * tc[i, 0] + lam[1] * tc[i, 1] + lam[2] * tc[i, 2]).reshape(-1)
                 for i in range(3)]
     om_pm = rg.omega if P == 1 else np.tile(rg.omega, P)
     cache = []
@@ -367,12 +368,13 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
             if m_ is nz or np.array_equal(m_, nz):
                 sums = s_
         if sums is None:
-            wgt = nz.reshape(-1)
-            idx = node[wgt]
-            Om = np.bincount(idx, weights=om_pm[wgt], minlength=P * N).reshape(P, N)
+            # unused triangles weighted 0 (adding zeros: the same sums, and
+            # faster than selecting the used ones first)
+            wgt = nz.reshape(-1).astype(np.float64)
+            Om = np.bincount(node, weights=om_pm * wgt, minlength=P * N).reshape(P, N)
             gs = None
             if want_hess:
-                gs = np.stack([np.bincount(idx, weights=g_[wgt], minlength=P * N)
+                gs = np.stack([np.bincount(node, weights=g_ * wgt, minlength=P * N)
                                for g_ in gtri]).reshape(3, P, N)
             sums = (Om, gs)
             cache.append((nz, sums))
@@ -385,9 +387,9 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
         vs = (v * s).reshape(C, P, N)
         # Ω terms per node
         value = (c1.reshape(C, P, N) * Om).sum(axis=2).T                  # (P, C)
-        grad = np.matmul((vs * Om).transpose(1, 0, 2), u)                  # (P, C, 3)
+        grad = matmul_rows((vs * Om).transpose(1, 0, 2), u)                # (P, C, 3)
         # ∇Ω / HΩ terms per triangle (coefficient of its far vertex), by edges
-        X = c1[:, node] * nz.reshape(-1)                                    # (C, P M)
+        X = np.take(c1, node, axis=1) * nz.reshape(-1)                      # (C, P M)
         ge, he = rg.edge_sums(a, X.reshape(C, P, M), want_hess)
         grad = grad + ge
         hess = None
@@ -399,8 +401,8 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
                 p_, q_ = _P6[j], _Q6[j]
                 np.multiply(u[:, p_], gs[q_], out=ug[j])
                 ug[j] += gs[p_] * u[:, q_]
-            h6 = he + np.matmul(vs.transpose(1, 0, 2), ug.transpose(1, 2, 0)) \
-                + np.matmul(va.transpose(1, 0, 2), rg.uu)
+            h6 = he + matmul_rows(vs.transpose(1, 0, 2), ug.transpose(1, 2, 0)) \
+                + matmul_rows(va.transpose(1, 0, 2), rg.uu)
             hess = _sym6_to_full(h6, vb)
         outs.append((value, grad, hess))
     return outs, n_tri

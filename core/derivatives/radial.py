@@ -38,6 +38,20 @@ _P6 = np.array([0, 0, 0, 1, 1, 2])
 _Q6 = np.array([0, 1, 2, 1, 2, 2])
 
 
+def matmul_rows(a, b):
+    """np.matmul(a, b) for a (..., C, K) with few rows, never as a BLAS
+    matrix-vector product: NumPy hands a one-row product to gemv, which
+    OpenBLAS splits over threads from m n >= 9216 (gemm only from
+    m n k >= 2^18), and the workers then spin for a while, doubling the
+    derivatives' CPU on an idle machine. A single row is padded with a zero
+    row (a gemm; the callers keep m n k below 2^18)."""
+    if a.shape[-2] != 1:
+        return np.matmul(a, b)
+    pad = np.zeros(a.shape[:-2] + (2, a.shape[-1]))
+    pad[..., 0, :] = a[..., 0, :]
+    return np.matmul(pad, b)[..., :1, :]
+
+
 def _sym6(a, b):
     """Packed sym(a bᵀ) = (a bᵀ + b aᵀ)/2 for rows (n, 3) -> (n, 6)."""
     return 0.5 * (a[:, _P6] * b[:, _Q6] + a[:, _Q6] * b[:, _P6])
@@ -119,6 +133,12 @@ class RadialGrid:
         self.left, self.right, self.ends = (x.astype(np.int32) for x in
                                             (self.left, self.right, self.ends))
         self.tri32 = tri.astype(np.int32)
+        # each slot's nodes as a contiguous index array, and the per-triangle
+        # constants triangle-major: np.take of contiguous indices / rows is
+        # 2-3x faster than fancy indexing with a strided column / along axis 1
+        self.tri_cols = [np.ascontiguousarray(tri[:, k]) for k in range(3)]
+        self._rowsT = np.ascontiguousarray(self._rows.T)              # (M, 45)
+        self.tchat_rows = self._rows[:9].reshape(3, 3, M)             # ĉ[comp, edge]
 
     # ------------------------------------------------------------------ sums
     def edge_sums(self, a, X, want_hess=True, chunk=None):
@@ -126,11 +146,14 @@ class RadialGrid:
         coefficients X (C, P, M) (channel rows) and inverse vertex distances
         a = 1/t (P, N). Returns (P, C, 3) and (P, C, 6) (packed), or None for
         the latter. Edges go in chunks of about 2^16 / (P C) (the
-        temporaries stay in cache; one chunk for a single point)."""
+        temporaries stay in cache), and of under 2^18 / (12 max(C, 2)): the
+        Hessian product per point, (C, 2n) @ (2n, 6), stays below OpenBLAS's
+        threading threshold (`matmul_rows`)."""
         C, P, M = X.shape
         E = self.n_edges
         if chunk is None:
-            chunk = max(1024, (1 << 16) // max(P * C, 1))
+            chunk = min(max(1024, (1 << 16) // max(P * C, 1)),
+                        ((1 << 18) - 1) // (12 * max(C, 2)))
         Xp = np.concatenate([X, np.zeros((C, P, 1))], axis=2)        # right = M: nothing
         g = np.zeros((P, C, 3))
         h = np.zeros((P, C, 6)) if want_hess else None
@@ -143,7 +166,7 @@ class RadialGrid:
             ai = np.take(a, self.ends[sl, 0], axis=1)
             aj = np.take(a, self.ends[sl, 1], axis=1)
             lam = ai + aj                                             # (P, n)
-            g += np.matmul(dX * lam[:, None, :], self.chat[sl])
+            g += matmul_rows(dX * lam[:, None, :], self.chat[sl])
             if want_hess:
                 # a_i² C_i + a_j² C_j + λ² ρ (C_i + C_j): two weights, two constants
                 rl2 = self.rho[sl] * lam * lam
@@ -151,7 +174,7 @@ class RadialGrid:
                 np.multiply(dX, (ai * ai + rl2)[:, None, :], out=W[:, :, 0])
                 np.multiply(dX, (aj * aj + rl2)[:, None, :], out=W[:, :, 1])
                 CD = self.CD2[:, sl].reshape(2 * n, 6) if n < E else self.CD
-                h += np.matmul(W.reshape(P, C, 2 * n), CD)
+                h += matmul_rows(W.reshape(P, C, 2 * n), CD)
         return g, h
 
     def triangle_derivs(self, a, m, want_hess=True):
@@ -159,7 +182,7 @@ class RadialGrid:
         triangles m (Q,) whose vertices (in the triangle's slot order) have
         inverse distances a (Q, 3)."""
         k = self._rows.shape[0] if want_hess else 9
-        c = np.take(self._rows[:k], m, axis=1)                        # (k, Q)
+        c = np.ascontiguousarray(np.take(self._rowsT, m, axis=0)[:, :k].T)    # (k, Q)
         a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
         lam = (a0 + a1, a1 + a2, a2 + a0)                             # edge k: slots k, k+1
         g = np.empty((3, len(m)))
