@@ -432,10 +432,16 @@ def march_interior(t, moments, A, e, row, node, sigma, want_hess=True):
     for c in range(C):
         Y[c][flat] = e[c]
     dm = moments if want_hess else moments[:, :4]
-    # one small product per (point, step): OpenBLAS splits a product with
-    # m·n·k >= 2^18 over threads whose workers then spin for a while, which
-    # on a shared 2-core machine costs more CPU than it saves
-    S = np.matmul(Y.reshape(C, P * K, N).transpose(1, 0, 2), dm).reshape(P, K, C, -1)
+    # products of as many (channel, step) rows as keep m·n·k below 2^18:
+    # OpenBLAS splits a larger one over threads whose workers then spin for
+    # a while, which on a shared 2-core machine costs more CPU than it saves
+    # (`matmul_rows`); 2x faster than one product per (point, step)
+    rows = Y.reshape(C * P * K, N)
+    step = max(1, ((1 << 18) - 1) // (N * dm.shape[1]))
+    S = np.empty((C * P * K, dm.shape[1]))
+    for i in range(0, C * P * K, step):
+        S[i:i + step] = matmul_rows(rows[i:i + step], dm)
+    S = S.reshape(C, P, K, -1).transpose(1, 2, 0, 3)                  # (P, K, C, 10)
     with np.errstate(divide="ignore"):
         inv_t = np.where(t > 0, 1.0 / t, 0.0)[:, :, None]              # (P, K, 1)
     g1 = sigma[None, None, :] + 2.0 * inv_t                            # (P, K, C)

@@ -137,6 +137,8 @@ class RadialGrid:
         # constants triangle-major: np.take of contiguous indices / rows is
         # 2-3x faster than fancy indexing with a strided column / along axis 1
         self.tri_cols = [np.ascontiguousarray(tri[:, k]) for k in range(3)]
+        self._left, self._right = self.left.astype(np.intp), self.right.astype(np.intp)
+        self._ends0, self._ends1 = (np.ascontiguousarray(self.ends[:, k], np.intp) for k in (0, 1))
         self._rowsT = np.ascontiguousarray(self._rows.T)              # (M, 45)
         self.tchat_rows = self._rows[:9].reshape(3, 3, M)             # ĉ[comp, edge]
 
@@ -146,35 +148,33 @@ class RadialGrid:
         coefficients X (C, P, M) (channel rows) and inverse vertex distances
         a = 1/t (P, N). Returns (P, C, 3) and (P, C, 6) (packed), or None for
         the latter. Edges go in chunks of about 2^16 / (P C) (the
-        temporaries stay in cache), and of under 2^18 / (12 max(C, 2)): the
-        Hessian product per point, (C, 2n) @ (2n, 6), stays below OpenBLAS's
+        temporaries stay in cache), and of under 2^18 / (6 max(C, 2)): the
+        Hessian products per point, (C, n) @ (n, 6), stay below OpenBLAS's
         threading threshold (`matmul_rows`)."""
         C, P, M = X.shape
         E = self.n_edges
         if chunk is None:
             chunk = min(max(1024, (1 << 16) // max(P * C, 1)),
-                        ((1 << 18) - 1) // (12 * max(C, 2)))
+                        ((1 << 18) - 1) // (6 * max(C, 2)))
         Xp = np.concatenate([X, np.zeros((C, P, 1))], axis=2)        # right = M: nothing
         g = np.zeros((P, C, 3))
         h = np.zeros((P, C, 6)) if want_hess else None
         for lo in range(0, E, chunk):
             sl = slice(lo, min(lo + chunk, E))
             n = sl.stop - lo
-            dX = np.take(Xp, self.left[sl], axis=2)
-            dX -= np.take(Xp, self.right[sl], axis=2)                # (C, P, n)
+            dX = np.take(Xp, self._left[sl], axis=2)
+            dX -= np.take(Xp, self._right[sl], axis=2)               # (C, P, n)
             dX = dX.transpose(1, 0, 2)                                # (P, C, n)
-            ai = np.take(a, self.ends[sl, 0], axis=1)
-            aj = np.take(a, self.ends[sl, 1], axis=1)
+            ai = np.take(a, self._ends0[sl], axis=1)
+            aj = np.take(a, self._ends1[sl], axis=1)
             lam = ai + aj                                             # (P, n)
             g += matmul_rows(dX * lam[:, None, :], self.chat[sl])
             if want_hess:
-                # a_i² C_i + a_j² C_j + λ² ρ (C_i + C_j): two weights, two constants
+                # a_i² C_i + a_j² C_j + λ² ρ (C_i + C_j): two weights, two
+                # constants (contiguous slices, no copy per chunk)
                 rl2 = self.rho[sl] * lam * lam
-                W = np.empty((P, C, 2, n))
-                np.multiply(dX, (ai * ai + rl2)[:, None, :], out=W[:, :, 0])
-                np.multiply(dX, (aj * aj + rl2)[:, None, :], out=W[:, :, 1])
-                CD = self.CD2[:, sl].reshape(2 * n, 6) if n < E else self.CD
-                h += matmul_rows(W.reshape(P, C, 2 * n), CD)
+                h += matmul_rows(dX * (ai * ai + rl2)[:, None, :], self.CD2[0, sl])
+                h += matmul_rows(dX * (aj * aj + rl2)[:, None, :], self.CD2[1, sl])
         return g, h
 
     def triangle_derivs(self, a, m, want_hess=True):
