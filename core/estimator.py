@@ -543,6 +543,11 @@ class RecordEstimator:
         self.albedo = np.asarray(scene.material_albedo, np.float64)
         self.emission = np.asarray(scene.material_emission, np.float64)
         self.material = scene.surface_material
+        # which surface triangles emit (the first-emitter search, per grid ray)
+        emissive = (self.emission.max(axis=1) > 0 if len(self.emission)
+                    else np.zeros(0, bool))
+        self.tri_emissive = (emissive[np.asarray(self.material)]
+                             if emissive.any() and len(self.material) else None)
         b = scene.bounces
         # x is the path's first scatter: nothing beyond it when it is terminal
         self.multiple_allowed = self.medium and not (1 > b.total or 1 > b.volume)
@@ -783,9 +788,9 @@ class RecordEstimator:
                 else:                          # sphere light: radial
                     q = o[c] + d[c] * tl[c, None] - light.c
                     n_e[c] = q / np.linalg.norm(q, axis=1, keepdims=True)
-        if len(self.emission) and hit.any():
+        if self.tri_emissive is not None and hit.any():
             em = np.zeros(P_N, bool)
-            em[hit] = self.emission[self.material[hits.tri[hit]]].max(axis=1) > 0
+            em[hit] = self.tri_emissive[hits.tri[hit]]
             em &= t_s < t_e
             if em.any():
                 c = np.nonzero(em)[0]
@@ -804,8 +809,7 @@ class RecordEstimator:
             c = np.nonzero(fin_e)[0]
             T_e[c] = self.geom.transmittance(o[c], d[c], t_e[c]) if self.medium else 1.0
         if esc.any() and distant:
-            c = np.nonzero(esc)[0]
-            T_e[c] = T_s[c]          # to infinity
+            np.copyto(T_e, T_s, where=esc[:, None])          # to infinity
         return t_e, Le, n_e, T_e, fin_e
 
     def _derivatives(self, b, single, multiple):
@@ -829,9 +833,12 @@ class RecordEstimator:
         # single: triangles of emitter (or end) vertices
         te_pos = np.where(fin_e, t_e, np.where(hit, t_s, self.far))
         far_e = ~fin_e & ~hit
+        # no emitter on the grid rays (distant lights only): the emitters'
+        # vertex set is the surfaces' (the same far vertices)
+        memo = {} if mult and not fin_e.any() else None
         outs, ntri = proxy.end_triangles(
             rg, te_pos.reshape(P, N), [(Le.reshape(P, N, 3), T_e.reshape(P, N, 3), sig, "T")],
-            far_e.reshape(P, N), stats=cstats)
+            far_e.reshape(P, N), stats=cstats, memo=memo)
         _, g, h = outs[0]
         stats["triangles"] += ntri
         g, h = proxy.to_world(R, g, h)
@@ -864,7 +871,7 @@ class RecordEstimator:
                 if shared:
                     layers.append(hlayer)
             outs, ntri = proxy.end_triangles(rg, ts_pos.reshape(P, N), layers,
-                                             (~hit).reshape(P, N), stats=cstats)
+                                             (~hit).reshape(P, N), stats=cstats, memo=memo)
             stats["triangles"] += ntri
             _, mg, mh = outs[0]
             mg, mh = pref[None, :, None] * mg, pref[None, :, None, None] * mh
@@ -1021,7 +1028,7 @@ class RecordEstimator:
             # it is live (no compaction: cheaper than the gathers)
             rq, nq, dq, pq, per = kept
             fq = rq * N + nq
-            share = proxy.node_shares_at(rq, nq, pj * K + kj, mj, om, tri,
+            share = proxy.node_shares_at(fq, nq, pj * K + kj, mj, om, tri,
                                          self.gconst["share"], P * K, N)
             share *= use.reshape(-1)[fq]
             # share · (J/p − c/p), channel rows (C, Q)
@@ -1031,7 +1038,7 @@ class RecordEstimator:
                 if cv:   # c of each point's run of march points
                     d_ch = d_ch - (c[0, ch] if P == 1 else np.repeat(c[:, ch], per)) / pq
                 np.multiply(share, d_ch, out=e[ch])
-            _, g, h = proxy.march_interior(tk, self.gconst["moments"], A, e, rq, nq, sig)
+            _, g, h = proxy.march_interior(tk, self.gconst["moments"], A, e, fq, sig)
             grad += g
             hess += h
             ntri += n_cells - len(pj)

@@ -110,7 +110,11 @@ def to_world(R, grad, hess):
 def _inverse_distances(t, stats=None):
     """1/t with t floored at T_FLOOR of the largest distance along the last
     axis (counted as "clamped" in stats)."""
-    floor = T_FLOOR * t.max(axis=-1, keepdims=True) + 1e-300
+    if t.shape[-1] == 3:      # a triangle's three: a reduction over 3 is slow in NumPy
+        tmax = np.maximum(np.maximum(t[..., 0], t[..., 1]), t[..., 2])[..., None]
+    else:
+        tmax = t.max(axis=-1, keepdims=True)
+    floor = T_FLOOR * tmax + 1e-300
     if stats is not None:
         stats["clamped"] = stats.get("clamped", 0) + int(np.count_nonzero(t < floor))
     return 1.0 / np.maximum(t, floor)
@@ -290,7 +294,7 @@ def _nonzero_rows(val):
     return out
 
 
-def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
+def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
     """Proxy sums over the grid triangles of one vertex set, for one or more
     value layers on it, in the points' grid frames (`to_world`).
 
@@ -308,13 +312,21 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
     val, G and u depend only on a triangle's far vertex, so the product rule
     (`_product_sums`) is applied per node: the Ω-only terms with the
     triangles' Ω summed per far vertex, the ∇Ω / HΩ terms with per-triangle
-    coefficients summed over the grid's edges (`RadialGrid.edge_sums`)."""
+    coefficients summed over the grid's edges (`RadialGrid.edge_sums`).
+
+    memo: a dict shared by calls on the same vertex set (r and far equal),
+    which then find each triangle's far vertex computed once."""
     P, N = r.shape
     tri = rg.triangles
     M = len(tri)
-    vr = _farthest(r, rg.tri_cols)                                    # (P, M)
     pi = np.arange(P)[:, None]
-    node = (pi * N + vr).reshape(-1)                                  # far vertex, flat
+    if memo is not None and "node" in memo:
+        vr, node = memo["vr"], memo["node"]
+    else:
+        vr = _farthest(r, rg.tri_cols)                                # (P, M)
+        node = (pi * N + vr).reshape(-1)                              # far vertex, flat
+        if memo is not None:
+            memo.update(vr=vr, node=node)
     keep = np.zeros(vr.shape, bool)
     masks = []
     for layer in layers:
@@ -408,12 +420,12 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None):
     return outs, n_tri
 
 
-def march_interior(t, moments, A, e, row, node, sigma, want_hess=True):
+def march_interior(t, moments, A, e, flat, sigma, want_hess=True):
     """Fixed volume cells at march steps, split among their vertices (grid frame).
 
     t (P, K) step distances; moments (N, 10) the grid directions' (1, ω,
     ωωᵀ packed); A (P, K, C) the step's factor σ_s/(4π) μ_k T(t_k); e (C, Q)
-    at the live march points (row = p K + k, node = n) (Q,) each: the solid angle the
+    at the live march points flat = (p K + k) N + n (Q,) each: the solid angle the
     node carries at the step (Σ Ω_Δ/3 over its interior cells,
     `node_shares_at`) times the source value its cells carry (J − c for the
     control variate). The kernel of a fixed cell at distance t along ω is
@@ -428,7 +440,6 @@ def march_interior(t, moments, A, e, row, node, sigma, want_hess=True):
     N = moments.shape[0]
     C = e.shape[0]
     Y = np.zeros((C, P * K * N))
-    flat = row * N + node
     for c in range(C):
         Y[c][flat] = e[c]
     dm = moments if want_hess else moments[:, :4]
@@ -457,11 +468,11 @@ def march_interior(t, moments, A, e, row, node, sigma, want_hess=True):
     return value, grad, hess
 
 
-def node_shares_at(row, node, jrow, jtri, omega_tri, tri, full_share, n_rows, N):
+def node_shares_at(flat, node, jrow, jtri, omega_tri, tri, full_share, n_rows, N):
     """The solid angle each live march point carries: Ω_Δ / 3 of every cell
     around its node, except the cells marked as depth jumps, which the patch
-    form takes whole. Points are given as (row, node), row = p K + k, the
-    jump cells as (jrow, jtri); full_share (N,) is Σ Ω_Δ/3 over all cells
+    form takes whole. Points are given as flat = row N + node, row = p K + k,
+    and their node, the jump cells as (jrow, jtri); full_share (N,) is Σ Ω_Δ/3 over all cells
     around each node. Returns (Q,). (A node whose ray ended carries nothing:
     there is no medium behind its surface; such points are not passed.)"""
     share = full_share[node]
@@ -469,5 +480,5 @@ def node_shares_at(row, node, jrow, jtri, omega_tri, tri, full_share, n_rows, N)
         w = omega_tri[jtri] / 3.0
         sub = np.bincount((jrow[:, None] * N + tri[jtri]).reshape(-1),
                           weights=np.repeat(w, 3), minlength=n_rows * N)
-        share = share - sub[row * N + node]
+        share = share - sub[flat]
     return share
