@@ -1010,10 +1010,19 @@ class RecordEstimator:
         A = pref[None, None, :] * mu[:, :, None] * Tk                       # (P, K, 3)
         # cells at steps k >= 1 with a live vertex: a vertex is live while
         # t_k < its ray's medium end, so (t increasing) a triangle's cells
-        # with a live vertex are k in [1, hi), hi = #{k: t_k < max end}
-        m0, m1, mm2 = (np.take(m2, c_, axis=1) for c_ in rg.tri_cols)
-        mmax = np.maximum(np.maximum(m0, m1), mm2)                         # (P, M)
-        hi = _count_below(tk, mmax, "left")                                 # #{k: t_k < max}
+        # with a live vertex are k in [1, hi), hi = #{k: t_k < max end}.
+        # The count is increasing in the end, so a triangle's is the largest
+        # of its vertices' (counted per node: half as many as triangles); a
+        # NaN end counts nothing and, as in max(), makes the triangle's NaN
+        nan = np.isnan(m2)
+        cnt = _count_below(tk, m2, "left")                                  # (P, N)
+        if nan.any():
+            cnt[nan] = K + 1
+        t0c, t1c, t2c = rg.tri_cols
+        hi = np.maximum(np.maximum(np.take(cnt, t0c, axis=1), np.take(cnt, t1c, axis=1)),
+                        np.take(cnt, t2c, axis=1))                          # (P, M)
+        if nan.any():
+            hi[hi > K] = 0
         n_cells = int(np.maximum(hi - 1, 0).sum())
         if mode == "volume-cv":
             # a cell is a fixed volume element split among its live vertices,
@@ -1021,8 +1030,9 @@ class RecordEstimator:
             # jump: an occluder's silhouette; some vertex's end < t_(k-1),
             # i.e. k > #{j: t_j <= min end}), where the patch form carries
             # the parallax of the medium revealed behind it
-            mmin = np.minimum(np.minimum(m0, m1), mm2)
-            lo = 1 + _count_below(tk, mmin, "right")                       # 1 + #{k: t_k <= min}
+            cnt = _count_below(tk, m2, "right")                             # NaN: 0
+            lo = 1 + np.minimum(np.minimum(np.take(cnt, t0c, axis=1), np.take(cnt, t1c, axis=1)),
+                                np.take(cnt, t2c, axis=1))                  # 1 + #{k: t_k <= min}
             pj, kj, mj = _cell_ranges(np.maximum(lo, 1), hi, K)
             # every kept point (sorted by (p, k, n)), its share zero unless
             # it is live (no compaction: cheaper than the gathers)
@@ -1052,11 +1062,16 @@ class RecordEstimator:
             # the cell's vertices: live ones at t_k, the others at their end
             dist = np.where(lv, tk[pk, kk][:, None], m2[pk[:, None], tv])
             # the cell's source: mean over its live vertices; G at the
-            # first live vertex (all live vertices lie at t_k)
-            dv = np.where(sel.reshape(-1)[fv][..., None], deviation(fv, pk[:, None]),
-                          0.0)                                              # (Q, 3, 3)
-            jbar = dv.sum(axis=1) / lv.sum(axis=1)[:, None]
-            first = np.argmax(lv, axis=1)
+            # first live vertex (all live vertices lie at t_k). Slot by slot:
+            # NumPy's reductions over a 3-long axis are slow
+            self_ = sel.reshape(-1)
+            jsum = None
+            for v in range(3):
+                fvv = fv[:, v]
+                dvv = np.where(self_[fvv][:, None], deviation(fvv, pk), 0.0)      # (Q, 3)
+                jsum = dvv if jsum is None else jsum + dvv
+            jbar = jsum / (lv[:, 0].astype(np.int64) + lv[:, 1] + lv[:, 2])[:, None]
+            first = np.where(lv[:, 0], 0, np.where(lv[:, 1], 1, 2))
             val = A[pk, kk] * jbar / np.maximum(Tk[pk, kk], 1e-300)         # σ_s/4π mu (J-c)
             (_, g, h), = proxy.cell_sums(rg, P, pk, mj, dist, first,
                                          [(val, Tk[pk, kk], sig, "T")], stats=cstats)
