@@ -349,13 +349,14 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
         # few triangles (e.g. the emitters of the single cache): each on its own
         p_idx, m_idx = np.nonzero(keep)
         v_idx = vr[p_idx, m_idx]
-        first = np.argmax(tri[m_idx] == v_idx[:, None], axis=1)
+        tm = np.take(tri, m_idx, axis=0)                              # (Q, 3)
+        first = np.where(tm[:, 0] == v_idx, 0, np.where(tm[:, 1] == v_idx, 1, 2))
         lay = []
         for layer, nz in zip(layers, masks):
             val, T, sigma, kind = layer[:4]
             v = val[p_idx, v_idx] * nz[p_idx, m_idx][:, None]
             lay.append((v, None if T is None else T[p_idx, v_idx], sigma, kind))
-        return cell_sums(rg, P, p_idx, m_idx, r[p_idx[:, None], tri[m_idx]], first, lay,
+        return cell_sums(rg, P, p_idx, m_idx, r[p_idx[:, None], tm], first, lay,
                          want_hess, stats, far=far[p_idx, v_idx]), n_tri
     a = _inverse_distances(r, stats)
     rn = np.maximum(r, 1e-300).reshape(-1)
@@ -476,9 +477,12 @@ def node_shares_at(flat, node, jrow, jtri, omega_tri, tri, full_share, n_rows, N
     around each node. Returns (Q,). (A node whose ray ended carries nothing:
     there is no medium behind its surface; such points are not passed.)"""
     share = full_share[node]
-    if len(jrow):
-        w = omega_tri[jtri] / 3.0
-        sub = np.bincount((jrow[:, None] * N + tri[jtri]).reshape(-1),
-                          weights=np.repeat(w, 3), minlength=n_rows * N)
-        share = share - sub[flat]
+    if len(jrow) and len(flat):
+        # the jump cells' vertices among the points (flat is sorted): sums of
+        # their Ω_Δ/3 per point, without a (rows, N) array
+        w = np.repeat(omega_tri[jtri] / 3.0, 3)
+        key = (jrow[:, None] * N + np.take(tri, jtri, axis=0)).reshape(-1)
+        pos = np.minimum(np.searchsorted(flat, key), len(flat) - 1)
+        hit = flat[pos] == key
+        share = share - np.bincount(pos[hit], weights=w[hit], minlength=len(flat))
     return share
