@@ -845,9 +845,12 @@ class RecordEstimator:
         single.grad[:] = pref[None, :, None] * g + dg
         single.hess[:] = pref[None, :, None, None] * h + dh
         # baseline, single: emitter samples with their vertex fixed
-        C = np.tile(w, P)[:, None] * T_e * Le                                    # (P*N, 3)
-        bg = _baseline_surface(C, d, te_pos, n_e, sig, fin_e, P) * pref[None, :, None]
-        single.baseline_grad[:] = bg + dg
+        if fin_e.any():
+            C = np.tile(w, P)[:, None] * T_e * Le                                # (P*N, 3)
+            bg = _baseline_surface(C, d, te_pos, n_e, sig, fin_e, P) * pref[None, :, None]
+            single.baseline_grad[:] = bg + dg
+        else:
+            single.baseline_grad[:] = dg
 
         if mult:
             tk, mu, Tk, live, TJ, Jw, keep, pk_, Lr = (b.tk, b.mu, b.Tk, b.live, b.TJ, b.Jw,

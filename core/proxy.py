@@ -285,12 +285,17 @@ def _farthest(r, cols):
     return np.where(np.take(r, t2, axis=1) > best, t2, v)
 
 
-def _nonzero_rows(val):
-    """(..., C) -> (...) whether any channel is non-zero (columns OR'ed: a
-    reduction over a short last axis is slow in NumPy)."""
-    out = val[..., 0] != 0
-    for c in range(1, val.shape[-1]):
-        out |= val[..., c] != 0
+def _channel_rows(val):
+    """(P, N, C) -> C-contiguous channel rows (C, P N)."""
+    return np.ascontiguousarray(val.reshape(-1, val.shape[-1]).T)
+
+
+def _nonzero_rows(rows):
+    """Channel rows (C, n) -> (n,) whether any channel is non-zero (rows
+    OR'ed: a reduction over a short axis is slow in NumPy)."""
+    out = rows[0] != 0
+    for c in range(1, len(rows)):
+        out |= rows[c] != 0
     return out
 
 
@@ -328,16 +333,20 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
         if memo is not None:
             memo.update(vr=vr, node=node)
     keep = np.zeros(vr.shape, bool)
-    masks = []
+    masks, rows = [], []
     for layer in layers:
         val, T, sigma, kind = layer[:4]
-        nzn = _nonzero_rows(val)                                      # per node
+        # channel rows (C, P N): contiguous for the tests here and the sums below
+        vT = _channel_rows(val)
+        TT = None if T is None else _channel_rows(T)
+        rows.append((vT, TT))
+        nzn = _nonzero_rows(vT)                                       # per node
         if kind == "T":
-            nzn &= _nonzero_rows(T)                                   # T >= 0
+            nzn &= _nonzero_rows(TT)                                  # T >= 0
         else:   # h - 1/σ ∝ e^(-σr): nothing from optically far end points
             sr = r * sigma[sigma > 0].min(initial=np.inf)
-            nzn &= ~far & (sr < H_SKIP_DEPTH)
-        nz = np.take(nzn.reshape(-1), node).reshape(P, M)
+            nzn &= (~far & (sr < H_SKIP_DEPTH)).reshape(-1)
+        nz = np.take(nzn, node).reshape(P, M)
         if len(layer) > 4 and layer[4] is not None:
             nz &= layer[4]
         masks.append(nz)
@@ -373,7 +382,7 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
     om_pm = rg.omega if P == 1 else np.tile(rg.omega, P)
     cache = []
     outs = []
-    for layer, nz in zip(layers, masks):
+    for layer, nz, (v, Tr) in zip(layers, masks, rows):
         val, T, sigma, kind = layer[:4]
         C = val.shape[-1]
         sums = None
@@ -393,8 +402,6 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
             cache.append((nz, sums))
         Om, gs = sums
         # channel rows (C, P N) from here on
-        v = np.ascontiguousarray(val.reshape(-1, C).T)
-        Tr = None if T is None else np.ascontiguousarray(T.reshape(-1, C).T)
         G, s, a_, b_ = _coefs(kind, rn, Tr, sigma, farf)
         c1 = v * G
         vs = (v * s).reshape(C, P, N)
