@@ -416,11 +416,8 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
         if want_hess:
             va = (v * a_).reshape(C, P, N) * Om
             vb = ((v * b_).reshape(C, P, N) * Om).sum(axis=2).T
-            ug = np.empty((6, P, N))                                        # u gsᵀ + gs uᵀ
-            for j in range(6):
-                p_, q_ = _P6[j], _Q6[j]
-                np.multiply(u[:, p_], gs[q_], out=ug[j])
-                ug[j] += gs[p_] * u[:, q_]
+            ug = rg.u_p6[:, None] * gs[_Q6]                                  # u gsᵀ + gs uᵀ
+            ug += gs[_P6] * rg.u_q6[:, None]                                # (6, P, N)
             h6 = he + matmul_rows(vs.transpose(1, 0, 2), ug.transpose(1, 2, 0)) \
                 + matmul_rows(va.transpose(1, 0, 2), rg.uu)
             hess = _sym6_to_full(h6, vb)
@@ -441,26 +438,32 @@ def march_interior(t, moments, A, e, flat, sigma, want_hess=True):
       ∇φ = φ (σ + 2/t) ω,   Hφ = φ [(g² + 2/t² + g/t) ωωᵀ − (g/t) I],  g = σ + 2/t.
     Returns value, grad, hess per point (P, C), (P, C, 3), (P, C, 3, 3).
 
-    The node sums Σ_n e_n (1, ω_n, ω_nω_nᵀ) per point and step are one
-    matrix product of e, scattered into (P, K, C, N), with the constant
-    moments; the step factors are applied after."""
+    The node sums Σ_n e_n (1, ω_n, ω_nω_nᵀ) per point and step are matrix
+    products of e, scattered into (C, K, N) per point, with the constant
+    moments; the step factors are applied after. flat must be sorted."""
     P, K = t.shape
     N = moments.shape[0]
     C = e.shape[0]
-    Y = np.zeros((C, P * K * N))
-    for c in range(C):
-        Y[c][flat] = e[c]
     dm = moments if want_hess else moments[:, :4]
+    # point by point (the (C, K, N) block of one point stays in cache), in
     # products of as many (channel, step) rows as keep m·n·k below 2^18:
     # OpenBLAS splits a larger one over threads whose workers then spin for
     # a while, which on a shared 2-core machine costs more CPU than it saves
     # (`matmul_rows`); 2x faster than one product per (point, step)
-    rows = Y.reshape(C * P * K, N)
     step = max(1, ((1 << 18) - 1) // (N * dm.shape[1]))
-    S = np.empty((C * P * K, dm.shape[1]))
-    for i in range(0, C * P * K, step):
-        S[i:i + step] = matmul_rows(rows[i:i + step], dm)
-    S = S.reshape(C, P, K, -1).transpose(1, 2, 0, 3)                  # (P, K, C, 10)
+    S = np.empty((P, K, C, dm.shape[1]))
+    bounds = np.searchsorted(flat, np.arange(P + 1) * (K * N))          # flat is sorted
+    for p in range(P):
+        lo, hi = bounds[p], bounds[p + 1]
+        Y = np.zeros((C, K * N))
+        f = flat[lo:hi] - p * K * N
+        for c in range(C):
+            Y[c][f] = e[c, lo:hi]
+        rows = Y.reshape(C * K, N)
+        Sp = np.empty((C * K, dm.shape[1]))
+        for i in range(0, C * K, step):
+            Sp[i:i + step] = matmul_rows(rows[i:i + step], dm)
+        S[p] = Sp.reshape(C, K, -1).transpose(1, 0, 2)                   # (K, C, 10)
     with np.errstate(divide="ignore"):
         inv_t = np.where(t > 0, 1.0 / t, 0.0)[:, :, None]              # (P, K, 1)
     g1 = sigma[None, None, :] + 2.0 * inv_t                            # (P, K, C)

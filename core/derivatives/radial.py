@@ -141,6 +141,8 @@ class RadialGrid:
         self._ends0, self._ends1 = (np.ascontiguousarray(self.ends[:, k], np.intp) for k in (0, 1))
         self._rowsT = np.ascontiguousarray(self._rows.T)              # (M, 45)
         self.tchat_rows = self._rows[:9].reshape(3, 3, M)             # ĉ[comp, edge]
+        wT = np.ascontiguousarray(w.T)
+        self.u_p6, self.u_q6 = wT[_P6], wT[_Q6]                       # (6, N) ω rows
 
     # ------------------------------------------------------------------ sums
     def edge_sums(self, a, X, want_hess=True, chunk=None):
@@ -183,18 +185,14 @@ class RadialGrid:
         inverse distances a (Q, 3)."""
         k = self._rows.shape[0] if want_hess else 9
         c = np.ascontiguousarray(np.take(self._rowsT, m, axis=0)[:, :k].T)    # (k, Q)
-        a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-        lam = (a0 + a1, a1 + a2, a2 + a0)                             # edge k: slots k, k+1
-        g = np.empty((3, len(m)))
-        for i in range(3):
-            g[i] = lam[0] * c[3 * i] + lam[1] * c[3 * i + 1] + lam[2] * c[3 * i + 2]
+        Q = len(m)
+        at = np.ascontiguousarray(a.T)                                # (3 slots, Q)
+        lam = at + np.roll(at, -1, axis=0)                            # edge k: slots k, k+1
+        # whole (component, edge/slot, Q) blocks: a few calls instead of one
+        # per entry (these sets are small, so the calls are what costs)
+        g = (c[:9].reshape(3, 3, Q) * lam).sum(axis=1)
         if not want_hess:
             return self.omega[m], g, None
-        sq = (a0 * a0, a1 * a1, a2 * a2)
-        l2 = (lam[0] * lam[0], lam[1] * lam[1], lam[2] * lam[2])
-        h = np.empty((6, len(m)))
-        for j in range(6):
-            C, D = 9 + 3 * j, 27 + 3 * j
-            h[j] = (sq[0] * c[C] + sq[1] * c[C + 1] + sq[2] * c[C + 2]
-                    + l2[0] * c[D] + l2[1] * c[D + 1] + l2[2] * c[D + 2])
+        h = (c[9:27].reshape(6, 3, Q) * (at * at)).sum(axis=1) \
+            + (c[27:45].reshape(6, 3, Q) * (lam * lam)).sum(axis=1)
         return self.omega[m], g, h
