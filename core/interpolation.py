@@ -1,8 +1,19 @@
 """Radiance from cache records at arbitrary points (METHOD.md "What a cache
 record holds"): each covering record extrapolates to first order,
-L_i + grad L_i . (x - x_i), negative values clamped to 0 per channel, and the
+L_i + grad L_i . (x - x_i), with the first-order term clamped per channel to
+[-L_i, +L_i] (so the extrapolation stays in [0, 2 L_i]), and the
 extrapolations are averaged with weights of the ellipsoid-normalised distance
-d = |R^-1 A^T (x - x_i)| (the index returns d^2 with each pair):
+d = |R^-1 A^T (x - x_i)| (the index returns d^2 with each pair).
+
+Why a symmetric clamp and not only the negative values: a record whose
+gradient is noisy (multiple scattering at a few thousand directions) or much
+steeper than its region (a shaft edge inside a region held at r_min) swings
+both ways over its region; cutting only the negative side keeps the positive
+swings and brightens the image on average (patio at 100x75, cache2-aniso:
+volume light +8% on two seeds with the one-sided clamp, +3% and +9% with the
+symmetric one, errors 10-30% lower; statues unchanged within noise,
+bench/bench_cache.py). Where the metric trusts the gradient |grad . d| < L and
+nothing changes.
 
 - "smooth" (default): w = (1 - d^2)^2, which falls to 0 with zero slope at the
   region's boundary, so the interpolated field is continuous (and C^1 where
@@ -55,18 +66,19 @@ class _Columns:
 
 
 def extrapolate(records, point_idx, record_idx, points, _cols=None):
-    """First-order extrapolation of each record to each paired point, clamped
-    to >= 0 per channel: (K, 3) for K pairs."""
+    """First-order extrapolation of each record to each paired point, the
+    first-order term clamped to [-L_i, L_i] per channel: (K, 3) for K pairs."""
     c = _cols if _cols is not None else _Columns(records)
     points = np.asarray(points, np.float64).reshape(-1, 3)
     d = [np.take(points[:, j], point_idx) - np.take(c.pos[j], record_idx) for j in range(3)]
     out = np.empty((len(point_idx), 3))
     for ch in range(3):
-        v = np.take(c.L[ch], record_idx)
-        for j in range(3):
-            v += np.take(c.grad[3 * ch + j], record_idx) * d[j]
-        np.maximum(v, 0.0, out=v)
-        out[:, ch] = v
+        L0 = np.take(c.L[ch], record_idx)
+        g = np.take(c.grad[3 * ch], record_idx) * d[0]
+        for j in (1, 2):
+            g += np.take(c.grad[3 * ch + j], record_idx) * d[j]
+        np.clip(g, -L0, L0, out=g)
+        out[:, ch] = L0 + g
     return out
 
 

@@ -115,7 +115,7 @@ def test_renderer_lookup_is_exact_under_one_record_and_continuous_at_a_boundary(
     out = lookup(caches, p)
     L, w, cov = out["single"]
     inside = (p ** 2).sum(1) < 0.8 ** 2 * (1 - 1e-9)
-    want = np.maximum(rec.L + p @ rec.grad[0].T, 0)
+    want = rec.L + np.clip(p @ rec.grad[0].T, -rec.L, rec.L)  # interpolation.extrapolate's clamp
     np.testing.assert_array_equal(cov, (p ** 2).sum(1) < 0.8 ** 2)
     np.testing.assert_allclose(L[inside], want[inside], rtol=1e-13, atol=1e-14)
     assert np.all(L[~inside] == 0) and not out["multiple"][2].any()

@@ -37,14 +37,20 @@ def test_single_record_gives_its_extrapolation_exactly():
     pts = rec.position + rng.uniform(-0.6, 0.6, (5000, 3))
     L, w, cov = interpolate(rec, cache_of(rec), pts)
     d = pts - rec.position
-    want = np.maximum(rec.L + d @ rec.grad[0].T, 0.0)
+    lin = d @ rec.grad[0].T
+    want = rec.L + np.clip(lin, -rec.L, rec.L)   # first-order term clamped to [-L, L]
     y = np.einsum("ji,nj->ni", rec.axes[0], d) / rec.radii[0]
     inside = (y ** 2).sum(1) < 1 - 1e-9
     assert inside.sum() > 200 and (~inside).sum() > 200
     np.testing.assert_allclose(L[inside], want[inside], rtol=1e-14, atol=1e-15)
     assert np.all(cov[inside])
-    # negative extrapolations clamp per channel, other channels untouched
-    assert (want[inside, 2] == 0).any() and (want[inside, 0] > 0).any()
+    # both clamps are exercised, per channel, and unclamped pairs are the plain
+    # first-order extrapolation
+    assert (lin[inside, 2] < -rec.L[0, 2]).any() and (lin[inside, 2] > rec.L[0, 2]).any()
+    free = inside[:, None] & (np.abs(lin) <= rec.L)
+    assert free[:, 0].sum() > 200 and free[:, 2].sum() > 20
+    np.testing.assert_allclose(L[free], (rec.L + lin)[free], rtol=1e-14, atol=1e-15)
+    assert L[inside].min() >= 0 and (L[inside] <= 2 * rec.L + 1e-15).all()
     # outside the ellipsoid: zero weight, zero radiance, not covered
     outside = (y ** 2).sum(1) > 1 + 1e-9
     assert np.all(w[outside] == 0) and not cov[outside].any() and np.all(L[outside] == 0)
