@@ -298,14 +298,16 @@ def test_sample_scene_shafts_cost_records(name, bpy_empty):
     occlusion-aware proxy hardly sees statues' key light, which spans less
     than one grid cell at 256 directions, or the patio's small sun.)"""
     import dataclasses
-    from volcache.core.integrators.cached import _Marcher, default_march_step
+    from volcache.core.integrators.cached import _Marcher
     from volcache.volcache_addon.blend_io import load_blend
     full = load_blend(str(SAMPLES / f"{name}.blend"))
     W, H = 20, 15
     settings = RenderSettings(method="cache2-aniso", spp=1, directions=256,
                               resolution_scale=W / full.width)
     caster, geom = _geometry(full, 0)
-    x = _Marcher(full, settings, caster, geom, W, H, default_march_step(full)).batch(
+    # march points every diag / 128 (not the renderer's default step, which
+    # may change): enough points in the shafts at 20x15 pixels
+    x = _Marcher(full, settings, caster, geom, W, H, scene_diagonal(full) / 128).batch(
         0, 0, 0, W * H, 1).x
     stats = {}
     for occ in (True, False):

@@ -72,7 +72,7 @@ from ..render import RenderResult
 from ..sampling import PixelStrata, dot, pixel_offsets
 from .path_tracer import PASS_SPP, PROGRESS_EVERY, _geometry, _Tracer
 
-STEPS_PER_DIAGONAL = 128   # default march step: diag / 128 ...
+STEPS_PER_DIAGONAL = 64    # default march step: diag / 64 ...
 STEP_OPTICAL = 0.25        # ... and at most 0.25 mean free paths
 MAX_POINTS_PER_BATCH = 1 << 20
 MAX_SWEEPS = 4             # placement passes over the render's rays (see phase 1)
@@ -81,7 +81,12 @@ MIN_TAIL_COS = 0.05
 
 
 def default_march_step(scene):
-    """diag / 128, and at most a quarter of the densest channel's mean free path."""
+    """diag / 64, and at most a quarter of the densest channel's mean free path.
+
+    diag / 64 rather than / 128: at statues 100x75, 16 spp, the Combined
+    error against Cycles per second was best at / 32 and / 64 (error^2 x time
+    4.4e-3 and 5.6e-3 against 1.1e-2 at / 128 and 8.1e-3 at / 16); / 64 keeps
+    the march noise of shaft edges below the surfaces' path-tracing noise."""
     lo, hi = scene.bounds()
     diag = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
     step = diag / STEPS_PER_DIAGONAL if diag > 0 else 1.0
