@@ -28,7 +28,9 @@ For each scene:
    cache2-aniso needs there and their ratios to cache1's (the paper's targets:
    <= 0.6x records, <= 0.7x time), and the RMSE ratio of each cache2-aniso run
    to Cycles at equal time (target <= 0.5);
-5. with matplotlib (requirements-dev.txt), figures in docs/figures/:
+5. with --readme, the tables (and 4.'s ratios) replace the block between
+   README.md's bench_cache markers;
+6. with matplotlib (requirements-dev.txt), figures in docs/figures/:
    cache_error_time_<scene>.png (Combined RMSE against seconds, every
    method) and cache_records_<scene>.png (top views of the records of the
    first cache2-aniso and cache1 runs, single and multiple scattering: each
@@ -173,7 +175,60 @@ def _label(row):
     if row["method"] in ("cycles", "pt"):
         return f"{row['method']} = time of {row['equal_time_to']}"
     kind = "tol" if row["method"] == "cache1" else "eps"
-    return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}"
+    q = f" ratio<={row['max_ratio']:g}" if row.get("max_ratio") is not None else ""
+    return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
+
+
+README_BEGIN = "<!-- bench_cache.py --readme: begin -->"
+README_END = "<!-- bench_cache.py --readme: end -->"
+
+
+def markdown(rows, command):
+    """The comparison as Markdown tables, one per scene (the paper's layout)."""
+    out = [f"Measured with `{command}` on {rows[0]['threads']} threads "
+           f"({time.strftime('%Y-%m-%d')}). RMSE of Combined against Cycles at "
+           f"{rows[0]['reference']['spp']} spp, less the reference's own noise; "
+           f"volume = the volume light passes.", ""]
+    for name in dict.fromkeys(r["scene"] for r in rows):
+        rs = [r for r in rows if r["scene"] == name]
+        ref = rs[0]["reference"]
+        out += [f"**{name}** {rs[0]['width']}x{rs[0]['height']} (reference noise "
+                f"{ref['own_rmse']['Combined']:.1e})", "",
+                "| method | seconds (placing + rendering) | records single / multiple | RMSE | "
+                "relMSE | mean ratio | volume RMSE |", "|---|---|---|---|---|---|---|"]
+        for r in rs:
+            e, v = r["errors"]["Combined"], r["errors"]["Volume"]
+            if "records" in r:
+                sec = f"{r['seconds']:.0f} ({r['placing']:.0f} + {r['rendering']:.0f})"
+                rec = f"{r['records']['single']} / {r['records']['multiple']}"
+            else:
+                sec = f"{r['seconds']:.0f}" + (f" ({r['spp']} spp)" if r.get("spp") else "")
+                rec = "-"
+            out.append(f"| {_label(r)} | {sec} | {rec} | {e[3]:.2e} | {e[1]:.2e} | {e[2]:.3f} | "
+                       f"{v[3]:.2e} |")
+        notes = []
+        for r in rs:
+            q = r.get("equal_error")
+            if q:
+                notes.append(f"at {_label(r)}'s RMSE cache2-aniso needs {q['aniso_records']:.0f} "
+                             f"records ({q['records_ratio']:.2f}x) and {q['aniso_seconds']:.0f} s "
+                             f"({q['time_ratio']:.2f}x)")
+            if "rmse_ratio_to_cycles_equal_time" in r:
+                notes.append(f"{_label(r)}: {r['rmse_ratio_to_cycles_equal_time']:.2f}x the RMSE "
+                             f"of Cycles at equal time")
+        out += [""] + [f"- {n}" for n in notes] + [""]
+    return "\n".join(out)
+
+
+def write_readme(text, path=ROOT / "README.md"):
+    """Replace the block between the README's bench_cache markers."""
+    doc = path.read_text()
+    a, b = doc.find(README_BEGIN), doc.find(README_END)
+    if a < 0 or b < a:
+        print(f"(README.md has no {README_BEGIN} ... {README_END} block: not written)")
+        return
+    path.write_text(doc[:a + len(README_BEGIN)] + "\n" + text + "\n" + doc[b:])
+    print("README.md: comparison table written")
 
 
 def figures(name, rows, records):
@@ -251,6 +306,11 @@ def main(argv=None):
     ap.add_argument("--pt-equal-time", action="store_true",
                     help="also our path tracer at the time of each cache2-aniso and cache1 run")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--readme", action="store_true",
+                    help="write the tables into README.md between its bench_cache markers")
+    ap.add_argument("--max-ratio", type=float, nargs="+", default=[None],
+                    help="cache2-aniso's axis-ratio cap(s): one run per value and --eps pair "
+                         "(default: the renderer's 10)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),
@@ -263,10 +323,13 @@ def main(argv=None):
     methods = [m for m in args.methods.split(",") if m]
     runs = []
     for i, e in enumerate(eps):
-        runs += [(m, e) for m in methods
-                 if m == "cache2-aniso" or (m == "cache2-iso" and i < args.iso_eps)]
+        for m in methods:
+            if m == "cache2-aniso":
+                runs += [(m, e, q) for q in args.max_ratio]
+            elif m == "cache2-iso" and i < args.iso_eps:
+                runs.append((m, e, None))
     if "cache1" in methods:
-        runs += [("cache1", t) for t in tol]
+        runs += [("cache1", t, None) for t in tol]
     rows = []
 
     def dump():
@@ -299,30 +362,33 @@ def main(argv=None):
         base = dict(scene=name, width=W, height=H, threads=args.threads,
                     reference=dict(renderer="cycles", spp=args.ref_spp, seconds=rsec,
                                    own_rmse=ref_rmse))
-        scene_rows, records = [], []
-        for method, (es, em) in runs:
+        scene_rows, records, seen = [], [], set()
+        for method, (es, em), max_ratio in runs:
+            extra = {} if max_ratio is None else {"max_ratio": max_ratio}
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
-                             eps_single=es, eps_multiple=em)
+                             eps_single=es, eps_multiple=em, **extra)
             t = time.perf_counter()
             r = render(scene, s)
             sec = time.perf_counter() - t
             st = r.stats
-            row = dict(base, method=method, eps=[es, em], spp=args.spp,
+            row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
                        directions=args.directions, seconds=sec, placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),
                        cache_queries=st["cache_queries"], errors=measure(_ours(r.layers)))
             rows.append(row)
             scene_rows.append(row)
-            if method in ("cache2-aniso", "cache1") and not any(m == method for m, _ in records):
+            if method in ("cache2-aniso", "cache1") and method not in seen:
+                seen.add(method)   # the top views show each method's first run
                 records.append((_label(row), r.records))
             print(f"{_label(row):<34} {sec:7.1f} ({st['time_placing']:5.1f}+"
                   f"{st['time_rendering']:5.1f}) {st['records']['single']:6d}/"
                   f"{st['records']['multiple']:<6d} {cols(row['errors'])}", flush=True)
             dump()
-            if method not in ("cache2-aniso", "cache1"):
-                continue
+            if (method not in ("cache2-aniso", "cache1")
+                    or (method == "cache2-aniso" and max_ratio != args.max_ratio[0])):
+                continue   # equal-time peers for the main runs only
             img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
                                time_limit=sec)
             crow = dict(base, method="cycles", equal_time_to=_label(row), seconds=csec,
@@ -343,7 +409,8 @@ def main(argv=None):
                       f"{cols(prow['errors'])}", flush=True)
             dump()
 
-        aniso = [r for r in scene_rows if r["method"] == "cache2-aniso"]
+        aniso = [r for r in scene_rows if r["method"] == "cache2-aniso"
+                 and r["max_ratio"] == args.max_ratio[0]]
         print(f"{name}: equal error and equal time (targets: records <= 0.6x, time <= 0.7x "
               f"of cache1 at its RMSE; RMSE <= 0.5x Cycles at equal time)")
         for r1 in (r for r in scene_rows if r["method"] == "cache1"):
@@ -374,6 +441,9 @@ def main(argv=None):
         dump()
         if not args.no_figures:
             figures(name, scene_rows, records)
+    if args.readme and rows:
+        write_readme(markdown(rows, "bench/bench_cache.py " + " ".join(argv if argv is not None
+                                                                        else sys.argv[1:])))
     return 0
 
 
