@@ -895,7 +895,7 @@ class RecordEstimator:
             multiple.grad[:], multiple.hess[:] = proxy.to_world(R, mg + gm, mh + hm)
             # baseline, multiple: surface samples + march samples (strata >= 1)
             C = np.tile(w, P)[:, None] * T_s * Lr
-            bg = _baseline_surface(C, d, ts_pos, n_f, sig, hit, P)
+            bg = _baseline_surface(C, d, ts_pos, n_f, sig, hit, P, zero_outside=True)
             # march samples of strata >= 1: Σ_k mu_k (σ + 2/t_k) T J per ray
             # (P, N, 3), as σ Σ_k mu T J + Σ_k (2 mu/t) T J (one product),
             # then Σ_n w_n ω_n in the grid frame
@@ -995,7 +995,7 @@ class RecordEstimator:
             (the deviation; only meant where live and kept)."""
             Jq = Jf[flat]
             if cv:
-                Jq = Jq - c[pi] / pf[flat][..., None]
+                Jq = Jq - (c[:1] if P == 1 else c[pi]) / pf[flat][..., None]
             return Jq
         m2 = m_end.reshape(P, N)
         if cv:
@@ -1115,14 +1115,15 @@ def _cell_ranges(lo, hi, K):
     return p[order], k[order], m[order]
 
 
-def _baseline_surface(C, d, t, n, sigma, valid, P):
+def _baseline_surface(C, d, t, n, sigma, valid, P, zero_outside=False):
     """Jarosz 2008 gradient of samples ending on a surface or emitter at
     distance t along d (normal n, any side), vertex fixed, visibility
     ignored: C [(σ + 2/r) ω + (n_f + cosθ ω)/(r cosθ)] (area measure, n_f
     facing x), summed over each point's samples. C (P*N, 3) the samples'
     contributions (channel), rows grouped by point. Returns (P, 3, 3):
     σ Σ C ω + Σ C q with the channel-free q = 2ω/r + (n_f + cosθ ω)/(r cosθ),
-    one batched product."""
+    one batched product. zero_outside: C is already 0 where not valid (the
+    surfaces' reflected radiance), so it needs no masking."""
     nv = int(np.count_nonzero(valid))
     sparse = nv < len(valid) // 4        # few samples (e.g. the single cache's emitters)
     if sparse:
@@ -1148,7 +1149,7 @@ def _baseline_surface(C, d, t, n, sigma, valid, P):
         R[pt[st]] = np.add.reduceat(X, st, axis=0)
         R = R.reshape(P, -1, 6)
     else:
-        Cv = np.where(valid[:, None], C, 0.0).reshape(P, -1, C.shape[1])
+        Cv = (C if zero_outside else np.where(valid[:, None], C, 0.0)).reshape(P, -1, C.shape[1])
         R = np.matmul(np.swapaxes(Cv, 1, 2), geo.reshape(6, P, -1).transpose(1, 2, 0))
     return sigma[None, :, None] * R[:, :, :3] + R[:, :, 3:]
 
