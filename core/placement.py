@@ -93,6 +93,18 @@ back) and at a sphere light's surface (the uniform, 4π-lit inside, where a
 record has ∇L = HL = 0): no region may cross one. world_fog's sphere light
 made VolumeSingle 5.9x too bright without it, 1.01 with it.
 
+Gradient bound (cache2, off by default: `gradient_bound` / `grad_bound` κ).
+The second-order metric trusts the gradient; where the proxy's gradient is
+noisy (multiple-scattering records a few cm above a sunlit, slatted floor:
+the patio's median |∇L| R / L is 4 at their region's edge, up to 9) the
+extrapolation swings by several L. κ limits every axis to κ L / |∇L · e_i|.
+Measured at 100x75, 16 spp, against Cycles (volume light RMSE / mean ratio):
+patio 9.5e-3 / 1.056 off, 7.0e-3 / 1.038 at κ = 1, 6.2e-3 / 1.018 at
+κ = 0.5 (31 -> 94 -> 384 multiple records); statues 9.9e-3 / 1.007 off,
+1.04e-2 / 1.016 at κ = 1 (1.9x the records, 1.6x the time) and 1.55e-2 at
+κ = 0.5 (5.5x the time). It helps where gradients are noisy and costs where
+they are good, so it stays an option.
+
 Radius limits. r_max = diag / 10 (valid_region.default_radius_limits).
 r_min defaults to the larger of diag / 2000 and the footprint of one pixel
 at the distance from the camera to the centre of the scene's bounds: a
@@ -120,6 +132,7 @@ METHOD_METRICS = {"cache1": ("first-order", False), "cache2-iso": ("second-order
 EPS_LENGTH = 0.1          # ε = ε_user (EPS_LENGTH · diag)³ for the second-order metric
 DEFAULT_FLOOR = 0.05      # absolute error floor, fraction of the cache's mean luminance
 DEFAULT_MAX_RATIO = 10.0  # anisotropic axis-ratio cap
+DEFAULT_GRAD_BOUND = None  # second order: radii <= kappa L / |grad L . e_i| if set (docstring)
 DEFAULT_TAU = 0.5         # neighbour check: relative disagreement that shrinks records
 MAX_ROUNDS = 64           # guard on placement rounds per batch of points
 COVERAGE_CHUNK = 1 << 16  # points per coverage query
@@ -138,6 +151,7 @@ class CacheParams:
     r_min: float
     r_max: float
     max_ratio: float = DEFAULT_MAX_RATIO
+    grad_bound: float | None = DEFAULT_GRAD_BOUND
     floor: float = DEFAULT_FLOOR
     tau: float = DEFAULT_TAU
     midpoint: bool = True
@@ -223,6 +237,7 @@ def resolve_params(scene, settings, width, height):
     return CacheParams(method=method, metric=metric, anisotropic=aniso, eps_user=eps_user,
                        eps=eps, r_min=r_min, r_max=r_max, r_check=r_check, r_cap=r_cap,
                        max_ratio=float(getattr(settings, "max_ratio", DEFAULT_MAX_RATIO)),
+                       grad_bound=getattr(settings, "gradient_bound", DEFAULT_GRAD_BOUND),
                        floor=float(getattr(settings, "error_floor", DEFAULT_FLOOR)),
                        directions=int(settings.directions), steps=int(settings.record_steps),
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
@@ -255,7 +270,8 @@ def make_records(params, positions, est, floor_lum, which):
     else:
         axes, radii = second_order_regions(Lm, hess, eps, params.r_min, params.r_cap[which],
                                            anisotropic=params.anisotropic,
-                                           max_ratio=params.max_ratio)
+                                           max_ratio=params.max_ratio, grad=grad,
+                                           kappa=params.grad_bound)
     return Records(position=positions, L=L, grad=grad, hess=hess, axes=axes, radii=radii), ok
 
 

@@ -65,6 +65,7 @@ class RenderSettings:
     radius_max: float | None = None
     error_floor: float = 0.05          # metric uses max(L, floor x the cache's mean L)
     max_ratio: float = 10.0            # anisotropic regions: longest / shortest axis cap
+    gradient_bound: float | None = None  # cache2: radii <= this x L / |grad L| per axis; None: off
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):
@@ -100,6 +101,9 @@ class RenderSettings:
                 raise SceneError(f"error floor must be >= 0, got {self.error_floor}")
             if not self.max_ratio >= 1:
                 raise SceneError(f"max ratio (axis ratio cap) must be >= 1, got {self.max_ratio}")
+            if self.gradient_bound is not None and not self.gradient_bound > 0:
+                raise SceneError(f"gradient bound must be > 0 (or None: off), got "
+                                 f"{self.gradient_bound}")
 
     @property
     def n_threads(self):

@@ -116,13 +116,27 @@ def _finish(vec, R, r_min, r_max, anisotropic, max_ratio):
     return np.ascontiguousarray(vec), R
 
 
+def gradient_bound(vec, R, Ls, g, kappa):
+    """Radii along the columns of `vec` limited to kappa Ls / |g . v_i|: the
+    first-order term of the extrapolation then changes L by at most kappa L
+    along each axis (vec (N,3,3), R (N,3), Ls (N,) scalar L, g (N,3) its
+    gradient)."""
+    gi = np.abs(np.einsum("nji,nj->ni", vec, g))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = np.where(gi > 0, kappa * np.maximum(Ls, 0.0)[:, None] / np.where(gi > 0, gi, 1.0),
+                         np.inf)
+    return np.minimum(R, bound)
+
+
 def second_order_regions(L, hess, eps, r_min, r_max, *, anisotropic=True, max_ratio=10.0,
-                         scalar="luminance"):
+                         scalar="luminance", grad=None, kappa=None):
     """Valid regions from the Hessian (METHOD.md "Second-order error control").
 
     L (N,3) RGB, hess (N,3,3,3) channel x axis x axis, eps > 0 the integrated
     relative error budget. scalar: "luminance" (default) or "worst" (per record,
-    the channel with L_c > 0 whose shortest radius is smallest). Returns
+    the channel with L_c > 0 whose shortest radius is smallest). With `grad`
+    (N,3,3) and `kappa`, each eigen-axis is also limited by `gradient_bound`
+    on the luminance gradient (placement's first-order bound). Returns
     (axes (N,3,3), radii (N,3)), radii ascending.
     """
     L = np.asarray(L, np.float64).reshape(-1, 3)
@@ -147,6 +161,10 @@ def second_order_regions(L, hess, eps, r_min, r_max, *, anisotropic=True, max_ra
     else:
         raise SceneError(f"cache metric scalar '{scalar}' is not supported: use 'luminance' or "
                          f"'worst'")
+    if grad is not None and kappa is not None:
+        grad = np.asarray(grad, np.float64).reshape(-1, 3, 3)
+        _finite_or_raise("second_order_regions", grad)
+        R = gradient_bound(vec, R, L @ LUMA, np.einsum("c,nci->ni", LUMA, grad), kappa)
     return _finish(vec, R, r_min, r_max, anisotropic, max_ratio)
 
 

@@ -242,6 +242,8 @@ def test_settings_the_cache_methods_refuse():
         render(sc, fast(eps_multiple=-1))
     with pytest.raises(SceneError, match="does not exist"):
         render(sc, fast(load_records="/nonexistent/cache.npz"))
+    with pytest.raises(SceneError, match="gradient bound must be > 0"):
+        render(sc, fast(gradient_bound=0.0))
 
 
 def test_cancel_stops_placement():

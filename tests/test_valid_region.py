@@ -108,6 +108,35 @@ def test_clamps_and_ratio_cap():
     assert np.all(Rc <= r_max) and np.all(Rc >= r_min)
 
 
+def test_gradient_bound_limits_the_first_order_term_per_axis():
+    # one isotropic Hessian (all radii equal), a gradient along x only: the
+    # bound shrinks the x axis to kappa L / |g_x| and leaves y, z alone, so
+    # the first-order change at the region's edge is kappa L along every axis
+    rng = np.random.default_rng(7)
+    n = 50
+    L = rng.uniform(0.5, 2.0, (n, 3))
+    H = np.zeros((n, 3, 3, 3))
+    H[:] = np.eye(3) * 1e-3
+    G = np.zeros((n, 3, 3))
+    gx = rng.uniform(1.0, 10.0, n)
+    G[:, :, 0] = gx[:, None]                       # same gradient in every channel
+    kappa = 0.5
+    axes0, R0 = second_order_regions(L, H, 0.05, 1e-4, 10.0, max_ratio=1e9)
+    axes, R = second_order_regions(L, H, 0.05, 1e-4, 10.0, max_ratio=1e9, grad=G, kappa=kappa)
+    Ls = L @ LUMA
+    want = np.minimum(kappa * Ls / gx, R0[:, 0])
+    np.testing.assert_allclose(R[:, 0], want, rtol=1e-12)
+    np.testing.assert_allclose(np.abs(axes[:, 0, 0]), 1.0, atol=1e-9)   # the short axis is x
+    np.testing.assert_allclose(R[:, 1:], R0[:, 1:], rtol=1e-12)
+    assert (gx * R[:, 0] <= kappa * Ls * (1 + 1e-12)).all()
+    # the axis-ratio cap applies after the bound
+    _, Rc = second_order_regions(L, H, 0.05, 1e-4, 10.0, max_ratio=2.0, grad=G, kappa=kappa)
+    assert (Rc[:, 2] <= 2.0 * Rc[:, 0] * (1 + 1e-12)).all()
+    # no gradient or no kappa: unchanged
+    np.testing.assert_array_equal(second_order_regions(L, H, 0.05, 1e-4, 10.0, max_ratio=1e9,
+                                                       grad=G)[1], R0)
+
+
 def test_isotropic_is_min_radius_sphere():
     rng = np.random.default_rng(4)
     h = rng.normal(size=(20, 3, 3, 3))
