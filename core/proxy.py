@@ -372,7 +372,7 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
     farf = far.reshape(-1)
     u = rg.directions                                                 # (N, 3), grid frame
     gtri = None
-    if want_hess:
+    if want_hess and any(layer[0].shape[-1] > 1 for layer in layers):
         # each triangle's ∇Ω = Σ_edges λ ĉ (component rows (3, P M)), for the u ∇Ωᵀ term
         at = [np.take(a, c_, axis=1) for c_ in rg.tri_cols]
         lam = [at[0] + at[1], at[1] + at[2], at[2] + at[0]]
@@ -385,6 +385,10 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
     for layer, nz, (v, Tr) in zip(layers, masks, rows):
         val, T, sigma, kind = layer[:4]
         C = val.shape[-1]
+        # one channel: the u ∇Ωᵀ term by edges too (Σ_Δ Y_Δ ∇Ω_Δᵀ with
+        # Y = val s u at the far vertex: three more rows in the edge sums),
+        # cheaper than each triangle's ∇Ω summed per node
+        by_edges = want_hess and C == 1
         sums = None
         for m_, s_ in cache:        # layers on the same triangles share the sums
             if m_ is nz or np.array_equal(m_, nz):
@@ -394,13 +398,12 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
             # faster than selecting the used ones first)
             wgt = nz.reshape(-1).astype(np.float64)
             Om = np.bincount(node, weights=om_pm * wgt, minlength=P * N).reshape(P, N)
-            gs = None
-            if want_hess:
-                gs = np.stack([np.bincount(node, weights=g_ * wgt, minlength=P * N)
-                               for g_ in gtri]).reshape(3, P, N)
-            sums = (Om, gs)
+            sums = [Om, None, wgt]
             cache.append((nz, sums))
-        Om, gs = sums
+        if want_hess and not by_edges and sums[1] is None:
+            sums[1] = np.stack([np.bincount(node, weights=g_ * sums[2], minlength=P * N)
+                                for g_ in gtri]).reshape(3, P, N)
+        Om, gs = sums[0], sums[1]
         # channel rows (C, P N) from here on
         G, s, a_, b_ = _coefs(kind, rn, Tr, sigma, farf)
         c1 = v * G
@@ -410,16 +413,26 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
         grad = matmul_rows((vs * Om).transpose(1, 0, 2), u)                # (P, C, 3)
         # ∇Ω / HΩ terms per triangle (coefficient of its far vertex), by edges
         X = np.take(c1, node, axis=1) * nz.reshape(-1)                      # (C, P M)
-        ge, he = rg.edge_sums(a, X.reshape(C, P, M), want_hess)
+        if by_edges:
+            uT = rg.uT if P == 1 else np.tile(rg.uT, (1, P))                # (3, P N)
+            vsu = (vs.reshape(C, 1, P * N) * uT).reshape(3 * C, P * N)
+            Y = np.take(vsu, node, axis=1) * nz.reshape(-1)                 # (3 C, P M)
+            ge, he, gy = rg.edge_sums(a, X.reshape(C, P, M), want_hess,
+                                      extra=Y.reshape(3 * C, P, M))
+            Mc = gy.reshape(P, C, 3, 3)                                      # Σ Y ∇Ωᵀ
+            ug_sum = Mc[..., _P6, _Q6] + Mc[..., _Q6, _P6]                  # (P, C, 6)
+        else:
+            ge, he = rg.edge_sums(a, X.reshape(C, P, M), want_hess)
         grad = grad + ge
         hess = None
         if want_hess:
             va = (v * a_).reshape(C, P, N) * Om
             vb = ((v * b_).reshape(C, P, N) * Om).sum(axis=2).T
-            ug = rg.u_p6[:, None] * gs[_Q6]                                  # u gsᵀ + gs uᵀ
-            ug += gs[_P6] * rg.u_q6[:, None]                                # (6, P, N)
-            h6 = he + matmul_rows(vs.transpose(1, 0, 2), ug.transpose(1, 2, 0)) \
-                + matmul_rows(va.transpose(1, 0, 2), rg.uu)
+            if not by_edges:
+                ug = rg.u_p6[:, None] * gs[_Q6]                              # u gsᵀ + gs uᵀ
+                ug += gs[_P6] * rg.u_q6[:, None]                            # (6, P, N)
+                ug_sum = matmul_rows(vs.transpose(1, 0, 2), ug.transpose(1, 2, 0))
+            h6 = he + ug_sum + matmul_rows(va.transpose(1, 0, 2), rg.uu)
             hess = _sym6_to_full(h6, vb)
         outs.append((value, grad, hess))
     return outs, n_tri

@@ -143,13 +143,15 @@ class RadialGrid:
         self.tchat_rows = self._rows[:9].reshape(3, 3, M)             # ĉ[comp, edge]
         wT = np.ascontiguousarray(w.T)
         self.u_p6, self.u_q6 = wT[_P6], wT[_Q6]                       # (6, N) ω rows
+        self.uT = wT                                                  # (3, N)
 
     # ------------------------------------------------------------------ sums
-    def edge_sums(self, a, X, want_hess=True, chunk=None):
+    def edge_sums(self, a, X, want_hess=True, chunk=None, extra=None):
         """Σ_Δ X_Δ ∇Ω_Δ and Σ_Δ X_Δ HΩ_Δ per point, for per-triangle
         coefficients X (C, P, M) (channel rows) and inverse vertex distances
         a = 1/t (P, N). Returns (P, C, 3) and (P, C, 6) (packed), or None for
-        the latter. Edges go in chunks of about 2^16 / (P C) (the
+        the latter; with `extra` (R, P, M) more rows whose Σ_Δ Y_Δ ∇Ω_Δ
+        alone is wanted, also those (P, R, 3). Edges go in chunks of about 2^16 / (P C) (the
         temporaries stay in cache), and of under 2^18 / (6 max(C, 2)): the
         Hessian products per point, (C, n) @ (n, 6), stay below OpenBLAS's
         threading threshold (`matmul_rows`)."""
@@ -161,6 +163,10 @@ class RadialGrid:
         Xp = np.concatenate([X, np.zeros((C, P, 1))], axis=2)        # right = M: nothing
         g = np.zeros((P, C, 3))
         h = np.zeros((P, C, 6)) if want_hess else None
+        if extra is not None:
+            R = extra.shape[0]
+            Yp = np.concatenate([extra, np.zeros((R, P, 1))], axis=2)
+            gy = np.zeros((P, R, 3))
         for lo in range(0, E, chunk):
             sl = slice(lo, min(lo + chunk, E))
             n = sl.stop - lo
@@ -171,13 +177,17 @@ class RadialGrid:
             aj = np.take(a, self._ends1[sl], axis=1)
             lam = ai + aj                                             # (P, n)
             g += matmul_rows(dX * lam[:, None, :], self.chat[sl])
+            if extra is not None:
+                dY = np.take(Yp, self._left[sl], axis=2)
+                dY -= np.take(Yp, self._right[sl], axis=2)
+                gy += matmul_rows(dY.transpose(1, 0, 2) * lam[:, None, :], self.chat[sl])
             if want_hess:
                 # a_i² C_i + a_j² C_j + λ² ρ (C_i + C_j): two weights, two
                 # constants (contiguous slices, no copy per chunk)
                 rl2 = self.rho[sl] * lam * lam
                 h += matmul_rows(dX * (ai * ai + rl2)[:, None, :], self.CD2[0, sl])
                 h += matmul_rows(dX * (aj * aj + rl2)[:, None, :], self.CD2[1, sl])
-        return g, h
+        return (g, h) if extra is None else (g, h, gy)
 
     def triangle_derivs(self, a, m, want_hess=True):
         """Ω (Q,), ∇Ω (3, Q) and packed HΩ (6, Q) (component rows) of
