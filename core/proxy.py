@@ -197,7 +197,10 @@ def _product_sums(P, p_idx, om, gom, hom, u, r, layers, far, want_hess=True):
     else:
         geo = np.concatenate([om[None], gom, om * u], axis=0)
         spans = ((0, 4), (4, 7))
-    starts = np.flatnonzero(np.r_[True, p_idx[1:] != p_idx[:-1]])
+    if p_idx[0] == p_idx[-1]:        # one point (sorted)
+        starts = np.zeros(1, np.int64)
+    else:
+        starts = np.flatnonzero(np.r_[True, p_idx[1:] != p_idx[:-1]])
     bounds = np.r_[starts, len(p_idx)]
     outs = []
     for val, T, sigma, kind in layers:
@@ -499,12 +502,16 @@ def node_shares_at(flat, node, jrow, jtri, omega_tri, tri, full_share, n_rows, N
     and their node, the jump cells as (jrow, jtri); full_share (N,) is Σ Ω_Δ/3 over all cells
     around each node. Returns (Q,). (A node whose ray ended carries nothing:
     there is no medium behind its surface; such points are not passed.)"""
-    share = full_share[node]
+    share = np.take(full_share, node)
     if len(jrow) and len(flat):
         # the jump cells' vertices among the points (flat is sorted): sums of
         # their Ω_Δ/3 per point, without a (rows, N) array
         w = np.repeat(omega_tri[jtri] / 3.0, 3)
         key = (jrow[:, None] * N + np.take(tri, jtri, axis=0)).reshape(-1)
+        # sorted keys search faster; a stable order keeps each point's sum
+        # in the same order
+        o = np.argsort(key, kind="stable")
+        key, w = key[o], w[o]
         pos = np.minimum(np.searchsorted(flat, key), len(flat) - 1)
         hit = flat[pos] == key
         share = share - np.bincount(pos[hit], weights=w[hit], minlength=len(flat))
