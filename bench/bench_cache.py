@@ -4,6 +4,8 @@ reference, per sample scene: the paper's comparison table.
     .venv/bin/python bench/bench_cache.py                       # 100x75 (25%), all scenes
     .venv/bin/python bench/bench_cache.py statues patio --full  # 400x300, as the README's table
     .venv/bin/python bench/bench_cache.py statues --eps 0.25,0.75 0.1,0.3 --tol 0.5,1.5
+    .venv/bin/python bench/bench_cache.py statues patio --full --methods none --curve 8,16,32,64
+    .venv/bin/python bench/bench_cache.py --plot-json A.json B.json --readme   # redraw, merge
 
 For each scene:
 1. the reference: Cycles (CPU, box filter of one pixel, no denoising,
@@ -22,6 +24,8 @@ For each scene:
 3. Cycles given the wall time of each cache2-aniso and cache1 run
    (`cycles.time_limit`, wall-clock measured around it too), and with
    --pt-equal-time our path tracer given the same time (`time_budget`);
+   with --curve T1,T2,... both at each of those times too (the error-time
+   curves; `--methods none` runs only these);
 4. equal error: where each cache1 run's Combined RMSE falls on the
    cache2-aniso runs' curve (log-log interpolation between the two runs that
    bracket it; outside them the row says so), the records and seconds
@@ -173,6 +177,8 @@ def _interp_at(rmse, runs, field):
 
 def _label(row):
     if row["method"] in ("cycles", "pt"):
+        if "curve" in row:
+            return f"{row['method']} {row['curve']:g} s"
         return f"{row['method']} = time of {row['equal_time_to']}"
     kind = "tol" if row["method"] == "cache1" else "eps"
     q = f" ratio<={row['max_ratio']:g}" if row.get("max_ratio") is not None else ""
@@ -190,7 +196,9 @@ def markdown(rows, command):
            f"{rows[0]['reference']['spp']} spp, less the reference's own noise; "
            f"volume = the volume light passes.", ""]
     for name in dict.fromkeys(r["scene"] for r in rows):
-        rs = [r for r in rows if r["scene"] == name]
+        rs = [r for r in rows if r["scene"] == name and "curve" not in r]
+        if not rs:
+            continue
         ref = rs[0]["reference"]
         out += [f"**{name}** {rs[0]['width']}x{rs[0]['height']} (reference noise "
                 f"{ref['own_rmse']['Combined']:.1e})", "",
@@ -305,6 +313,12 @@ def main(argv=None):
     ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
     ap.add_argument("--pt-equal-time", action="store_true",
                     help="also our path tracer at the time of each cache2-aniso and cache1 run")
+    ap.add_argument("--curve", default="",
+                    help="comma-separated seconds: Cycles and our path tracer at each, for the "
+                         "error-time curves (e.g. 8,16,32,64)")
+    ap.add_argument("--plot-json", nargs="*", default=None,
+                    help="only redraw the error-time figures from these JSON files of earlier "
+                         "runs (merged), no rendering")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--readme", action="store_true",
                     help="write the tables into README.md between its bench_cache markers")
@@ -317,10 +331,19 @@ def main(argv=None):
                     help="also write the rows here (default under bench/refs/)")
     args = ap.parse_args(argv)
     scale = args.scale or (1.0 if args.full else 0.25)
+    if args.plot_json is not None:
+        rows = [r for p in args.plot_json for r in json.load(open(p))]
+        for name in dict.fromkeys(r["scene"] for r in rows):
+            figures(name, [r for r in rows if r["scene"] == name], [])
+        if args.readme:
+            write_readme(markdown(rows, "bench/bench_cache.py " + " ".join(
+                argv if argv is not None else sys.argv[1:])))
+        return 0
+    curve = [float(v) for v in args.curve.split(",") if v]
     settings_cls, render, load_blend = _import()
     eps = [tuple(float(v) for v in e.split(",")) for e in args.eps]
     tol = [tuple(float(v) for v in e.split(",")) for e in args.tol]
-    methods = [m for m in args.methods.split(",") if m]
+    methods = [m for m in args.methods.split(",") if m and m != "none"]
     runs = []
     for i, e in enumerate(eps):
         for m in methods:
@@ -407,6 +430,22 @@ def main(argv=None):
                 scene_rows.append(prow)
                 print(f"{_label(prow):<34} {psec:7.1f} ({p.stats['spp']:5d} spp) {'':>13} "
                       f"{cols(prow['errors'])}", flush=True)
+            dump()
+
+        for sec in curve:
+            img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
+                               time_limit=sec)
+            crow = dict(base, method="cycles", curve=sec, seconds=csec, errors=measure(img))
+            t = time.perf_counter()
+            p = render(scene, settings_cls(method="pt", time_budget=sec, seed=args.seed,
+                                           threads=args.threads, resolution_scale=scale))
+            prow = dict(base, method="pt", curve=sec, seconds=time.perf_counter() - t,
+                        spp=p.stats["spp"], errors=measure(_ours(p.layers)))
+            for row in (crow, prow):
+                rows.append(row)
+                scene_rows.append(row)
+                print(f"{_label(row):<34} {row['seconds']:7.1f} {'':>27} {cols(row['errors'])}",
+                      flush=True)
             dump()
 
         aniso = [r for r in scene_rows if r["method"] == "cache2-aniso"
