@@ -10,8 +10,8 @@ gradient is noisy (multiple scattering at a few thousand directions) or much
 steeper than its region (a shaft edge inside a region held at r_min) swings
 both ways over its region; cutting only the negative side keeps the positive
 swings and brightens the image on average (patio at 100x75, cache2-aniso:
-volume light +8% on two seeds with the one-sided clamp, +3% and +9% with the
-symmetric one, errors 10-30% lower; statues unchanged within noise,
+volume light +10% and +8% on two seeds with the one-sided clamp, +9% and +3% with the
+symmetric one, volume errors 11% and 45% lower; statues unchanged within noise,
 bench/bench_cache.py). Where the metric trusts the gradient |grad . d| < L and
 nothing changes.
 
