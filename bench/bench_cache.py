@@ -311,6 +311,8 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the cache runs")
     ap.add_argument("--directions", type=int, default=256, help="directions per record")
     ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
+    ap.add_argument("--no-equal-time", action="store_true",
+                    help="skip Cycles at the cache runs' times (e.g. for --max-ratio studies)")
     ap.add_argument("--pt-equal-time", action="store_true",
                     help="also our path tracer at the time of each cache2-aniso and cache1 run")
     ap.add_argument("--curve", default="",
@@ -409,7 +411,7 @@ def main(argv=None):
                   f"{st['time_rendering']:5.1f}) {st['records']['single']:6d}/"
                   f"{st['records']['multiple']:<6d} {cols(row['errors'])}", flush=True)
             dump()
-            if (method not in ("cache2-aniso", "cache1")
+            if (args.no_equal_time or method not in ("cache2-aniso", "cache1")
                     or (method == "cache2-aniso" and max_ratio != args.max_ratio[0])):
                 continue   # equal-time peers for the main runs only
             img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
