@@ -80,6 +80,11 @@ def _import():
         sys.path.insert(0, str(ROOT.parent))
     from volcache.core.render import RenderSettings, render
     from volcache.volcache_addon.blend_io import load_blend
+    # import everything a render will use now: `render` imports its
+    # integrators on first use, and a run of an hour must not pick up source
+    # edited after it started
+    import volcache.core.integrators.cached  # noqa: F401
+    import volcache.core.integrators.path_tracer  # noqa: F401
     return RenderSettings, render, load_blend
 
 
