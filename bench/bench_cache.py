@@ -85,6 +85,7 @@ def _import():
     # edited after it started
     import volcache.core.integrators.cached  # noqa: F401
     import volcache.core.integrators.path_tracer  # noqa: F401
+    import volcache.core.estimator  # noqa: F401
     return RenderSettings, render, load_blend
 
 
