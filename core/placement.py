@@ -489,22 +489,18 @@ def consistency_scales(old, new, tau, floor_lum, r_min, midpoint=True, dark_lum=
         return (top > floor_lum) & (np.abs(va - vb) > tau * top)
 
     shrink_rec, shrink_s = [], []
-    cA = a_i < 1.0
-    if cA.any():
-        k = np.nonzero(cA)[0]
-        b = bad(_extrap_lum(rec, i[k], xj[k]), lum[j[k]])
-        shrink_rec.append(i[k[b]])
-        shrink_s.append(a_i[k[b]])
-    cB = a_j < 1.0
-    if cB.any():
-        k = np.nonzero(cB)[0]
-        b = bad(_extrap_lum(rec, j[k], xi[k]), lum[i[k]])
-        shrink_rec.append(j[k[b]])
-        shrink_s.append(a_j[k[b]])
+    # each side of a pair: a record whose region holds its partner's centre
+    # (a < 1) shrinks when its extrapolation there disagrees with the partner
+    for a, me, other, x_other in ((a_i, i, j, xj), (a_j, j, i, xi)):
+        k = np.nonzero(a < 1.0)[0]
+        if len(k):
+            b = bad(_extrap_lum(rec, me[k], x_other[k]), lum[other[k]])
+            shrink_rec.append(me[k[b]])
+            shrink_s.append(a[k[b]])
     with np.errstate(divide="ignore"):
         lo = np.maximum(0.0, 1.0 - 1.0 / a_j)
         hi = np.minimum(1.0, 1.0 / a_i)
-    cC = ~cA & ~cB & (lo < hi) & midpoint
+    cC = (a_i >= 1.0) & (a_j >= 1.0) & (lo < hi) & midpoint
     if cC.any():
         k = np.nonzero(cC)[0]
         t = 0.5 * (lo[k] + hi[k])
