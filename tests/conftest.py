@@ -54,6 +54,19 @@ def cycles_box(bpy, spp, tmp_path, seed=0):
     return read_exr_rgba(sc.render.filepath)[..., :3].astype(np.float64)
 
 
+def box_triangles(lo, hi, dtype=np.float64):
+    """A closed box with outward winding (normal (v1 - v0) x (v2 - v0)), 12
+    triangles (12, 3, 3)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    c = lo + np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * (hi - lo)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    v = c[np.array([t for a, b, cc, dd in quads for t in ((a, b, cc), (a, cc, dd))])]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    flip = np.einsum("ij,ij->i", n, v.mean(axis=1) - (lo + hi) / 2) < 0
+    v[flip] = v[flip][:, ::-1]
+    return v.astype(dtype)
+
+
 def block_means(img, b=8):
     """Average over b x b pixel tiles (edges cropped)."""
     h, w = img.shape[0] // b * b, img.shape[1] // b * b

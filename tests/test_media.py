@@ -1,24 +1,18 @@
 """core.media: in-medium intervals and lengths against exact slab answers."""
 
+import functools
+
 import numpy as np
 import pytest
 
 from volcache.core.media import MediumGeometry, segment_lengths, transmittance_rgb
 from volcache.core.raycast import RayCaster
 from volcache.core.scene import Camera, Medium, Scene
+from volcache.tests.conftest import box_triangles as _box
+
+box_triangles = functools.partial(_box, dtype=np.float32)
 
 
-
-def box_triangles(lo, hi):
-    """A closed box with outward winding (normal (v1 - v0) x (v2 - v0)), 12 triangles."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    c = lo + np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * (hi - lo)
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    v = c[np.array([t for a, b, cc, dd in quads for t in ((a, b, cc), (a, cc, dd))])]
-    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    flip = np.einsum("ij,ij->i", n, v.mean(axis=1) - (lo + hi) / 2) < 0
-    v[flip] = v[flip][:, ::-1]
-    return v.astype(np.float32)
 
 SIGMA_S = np.array([0.5, 1.0, 0.0])
 SIGMA_A = np.array([0.25, 0.0, 0.0])

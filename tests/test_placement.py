@@ -18,6 +18,7 @@ from volcache.core.placement import (CACHES, EPS_LENGTH, LIGHT_CLIP_FLOOR, Place
 from volcache.core.records import Records
 from volcache.core.render import RenderSettings
 from volcache.core.scene import AreaLight, Camera, Medium, Scene
+from volcache.tests.conftest import box_triangles
 from volcache.core.valid_region import LUMA
 
 SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_blends"
@@ -25,16 +26,6 @@ SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_blends"
 
 # --------------------------------------------------------------------------- scenes
 
-def box_triangles(lo, hi):
-    """A closed box with outward winding, 12 triangles."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    c = lo + np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * (hi - lo)
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    v = c[np.array([t for a, b, cc, dd in quads for t in ((a, b, cc), (a, cc, dd))])]
-    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    flip = np.einsum("ij,ij->i", n, v.mean(axis=1) - (lo + hi) / 2) < 0
-    v[flip] = v[flip][:, ::-1]
-    return v
 
 
 def plate(x0, x1, y0, y1, z):

@@ -1,10 +1,15 @@
 """core.raycast against a brute-force float64 Möller–Trumbore over all triangles."""
 
+import functools
+
 import numpy as np
 import pytest
 
 from volcache.core.raycast import RayCaster
 from volcache.core.scene import Camera, Medium, Scene
+from volcache.tests.conftest import box_triangles as _box
+
+box_triangles = functools.partial(_box, dtype=np.float32)
 
 
 def make_scene(surf=None, bnd=None, cam=(0.0, -5.0, 0.0)):
@@ -172,21 +177,6 @@ def test_boundary_hits_next_beyond():
     np.testing.assert_array_equal(E[:, :2], [[False, False], [True, False], [True, False]])
 
 
-def box_triangles(lo, hi):
-    """A closed box with outward winding, 12 triangles."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    c = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    c = lo + c * (hi - lo)
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    tris = []
-    for a, b, cc, dd in quads:
-        tris += [(a, b, cc), (a, cc, dd)]
-    v = c[np.array(tris)]
-    # orient outward: the normal must point away from the box's centre
-    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    flip = np.einsum("ij,ij->i", n, v.mean(axis=1) - (lo + hi) / 2) < 0
-    v[flip] = v[flip][:, ::-1]
-    return v.astype(np.float32)
 
 
 def test_results_do_not_depend_on_threads_or_chunks():
