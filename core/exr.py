@@ -184,9 +184,12 @@ def _open(path, **kw):
 def read_exr(path, view_layer=None):
     """{pass name: (H, W, C) float32, row 0 = top} from an EXR written by
     `write_exr` (or by Blender). `view_layer` picks one view layer when the
-    file has several; a plain R/G/B(/A) file reads as {"Combined": ...}."""
+    file has several; a plain R/G/B(/A) file reads as {"Combined": ...}.
+    Every part of a multi-part file is read: Blender 5 writes one part per
+    pass, and the first part alone holds only Combined."""
     with _open(path, separate_channels=True) as f:
-        ch = {n: np.asarray(c.pixels, np.float32) for n, c in f.channels().items()}
+        ch = {n: np.asarray(c.pixels, np.float32)
+              for part in f.parts for n, c in part.channels.items()}
     groups = {}
     for name, px in ch.items():
         parts = name.rsplit(".", 2)

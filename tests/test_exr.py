@@ -2,6 +2,7 @@
 Blender (the bpy module) reading the files back."""
 
 import os
+import pathlib
 import struct
 import zlib
 
@@ -10,6 +11,8 @@ import pytest
 
 from volcache.core import exr, png
 from volcache.core.errors import SceneError
+
+SAMPLES = pathlib.Path(__file__).resolve().parent.parent / "sample_blends"
 
 H, W = 6, 10
 PASSES = ("Surface", "VolumeSingle", "VolumeMultiple")
@@ -278,3 +281,32 @@ def test_png_unwritable_folder_and_failed_write(tmp_path, monkeypatch):
     with pytest.raises(SceneError, match="No space left"):
         png.write_png_preview(tmp_path / "p.png", img)
     assert os.listdir(tmp_path) == []
+
+
+def test_reads_every_part_of_a_blender_multilayer_file(tmp_path):
+    """Blender 5 writes a multilayer EXR as one part per pass: all of them
+    must come back, each equal to what OpenEXR reads from its own part."""
+    import OpenEXR
+    import bpy
+    bpy.ops.wm.open_mainfile(filepath=str(SAMPLES / "fog_box.blend"))
+    sc, vl = bpy.context.scene, bpy.context.view_layer
+    sc.render.engine = "CYCLES"
+    sc.cycles.samples, sc.cycles.device = 2, "CPU"
+    sc.render.resolution_percentage = 5
+    vl.cycles.use_pass_volume_direct = vl.cycles.use_pass_volume_indirect = True
+    ims = sc.render.image_settings
+    ims.media_type = "MULTI_LAYER_IMAGE"
+    ims.file_format, ims.color_depth = "OPEN_EXR_MULTILAYER", "32"
+    sc.render.filepath = str(tmp_path / "cycles.exr")
+    try:
+        bpy.ops.render.render(write_still=True)
+    finally:
+        bpy.ops.wm.read_homefile(use_empty=True)   # leave no sample scene to later tests
+    path, layer = str(tmp_path / "cycles.exr"), "ViewLayer"
+    with OpenEXR.File(path, separate_channels=True) as f:
+        assert len(f.parts) > 1      # the case this test is about
+        want = {n: np.asarray(c.pixels) for p in f.parts for n, c in p.channels.items()}
+    back = exr.read_exr(path)
+    assert {"Combined", "Volume Direct", "Volume Indirect"} <= set(back)
+    np.testing.assert_array_equal(back["Volume Direct"][..., 0], want[f"{layer}.Volume Direct.R"])
+    assert back["Combined"].shape[-1] == 4 and back["Volume Direct"].shape[-1] == 3
