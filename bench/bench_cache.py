@@ -394,6 +394,26 @@ def main(argv=None):
                     reference=dict(renderer="cycles", spp=args.ref_spp, seconds=rsec,
                                    own_rmse=ref_rmse))
         scene_rows, records, seen = [], [], set()
+        def peers(sec, with_pt, **tag):
+            """Cycles (time_limit) and, with_pt, our path tracer (time_budget)
+            given `sec` seconds; their rows carry `tag`."""
+            img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
+                               time_limit=sec)
+            out = [dict(base, method="cycles", seconds=csec, errors=measure(img), **tag)]
+            if with_pt:
+                t = time.perf_counter()
+                p = render(scene, settings_cls(method="pt", time_budget=sec, seed=args.seed,
+                                               threads=args.threads, resolution_scale=scale))
+                out.append(dict(base, method="pt", seconds=time.perf_counter() - t,
+                                spp=p.stats["spp"], errors=measure(_ours(p.layers)), **tag))
+            for row in out:
+                rows.append(row)
+                scene_rows.append(row)
+                spp = f"({row['spp']:5d} spp)" if "spp" in row else ""
+                print(f"{_label(row):<34} {row['seconds']:7.1f} {spp:<13} {'':>13} "
+                      f"{cols(row['errors'])}", flush=True)
+            dump()
+
         for method, (es, em), max_ratio in runs:
             extra = {} if max_ratio is None else {"max_ratio": max_ratio}
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
@@ -420,41 +440,10 @@ def main(argv=None):
             if (args.no_equal_time or method not in ("cache2-aniso", "cache1")
                     or (method == "cache2-aniso" and max_ratio != args.max_ratio[0])):
                 continue   # equal-time peers for the main runs only
-            img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
-                               time_limit=sec)
-            crow = dict(base, method="cycles", equal_time_to=_label(row), seconds=csec,
-                        errors=measure(img))
-            rows.append(crow)
-            scene_rows.append(crow)
-            print(f"{_label(crow):<34} {csec:7.1f} {'':>27} {cols(crow['errors'])}", flush=True)
-            if args.pt_equal_time:
-                t = time.perf_counter()
-                p = render(scene, settings_cls(method="pt", time_budget=sec, seed=args.seed,
-                                               threads=args.threads, resolution_scale=scale))
-                psec = time.perf_counter() - t
-                prow = dict(base, method="pt", equal_time_to=_label(row), seconds=psec,
-                            spp=p.stats["spp"], errors=measure(_ours(p.layers)))
-                rows.append(prow)
-                scene_rows.append(prow)
-                print(f"{_label(prow):<34} {psec:7.1f} ({p.stats['spp']:5d} spp) {'':>13} "
-                      f"{cols(prow['errors'])}", flush=True)
-            dump()
+            peers(sec, args.pt_equal_time, equal_time_to=_label(row))
 
         for sec in curve:
-            img, csec = cycles(SAMPLES / f"{name}.blend", scale, args.threads, args.seed,
-                               time_limit=sec)
-            crow = dict(base, method="cycles", curve=sec, seconds=csec, errors=measure(img))
-            t = time.perf_counter()
-            p = render(scene, settings_cls(method="pt", time_budget=sec, seed=args.seed,
-                                           threads=args.threads, resolution_scale=scale))
-            prow = dict(base, method="pt", curve=sec, seconds=time.perf_counter() - t,
-                        spp=p.stats["spp"], errors=measure(_ours(p.layers)))
-            for row in (crow, prow):
-                rows.append(row)
-                scene_rows.append(row)
-                print(f"{_label(row):<34} {row['seconds']:7.1f} {'':>27} {cols(row['errors'])}",
-                      flush=True)
-            dump()
+            peers(sec, True, curve=sec)
 
         aniso = [r for r in scene_rows if r["method"] == "cache2-aniso"
                  and r["max_ratio"] == args.max_ratio[0]]
