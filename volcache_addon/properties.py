@@ -48,10 +48,6 @@ def method_label(ident):
     return ident
 
 
-def cache_methods_available():
-    return any(method_available(m) for m in CACHE_METHODS)
-
-
 def path_options(*options):
     """Options for a file path property: Blender 4.5 added
     'PATH_SUPPORTS_BLEND_RELATIVE' (and warns about '//' on operator paths
