@@ -120,7 +120,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import Cancelled, SceneError
-from .interpolation import RadianceCache
+from .interpolation import RadianceCache, extrapolate
 from .records import Records
 from .valid_region import LUMA, default_radius_limits, first_order_regions, second_order_regions
 
@@ -359,9 +359,9 @@ def _norm_dist(rec, ids, pts):
 
 
 def _extrap_lum(rec, ids, pts):
-    """Luminance of the records' clamped first-order extrapolation at points."""
-    v = rec.L[ids] + np.einsum("nci,ni->nc", rec.grad[ids], pts - rec.position[ids])
-    return np.maximum(v, 0.0) @ LUMA
+    """Luminance of the records `ids` extrapolated to `pts` (one point per id)
+    as a lookup extrapolates them (`interpolation.extrapolate`'s clamp)."""
+    return extrapolate(rec, np.arange(len(ids)), ids, pts) @ LUMA
 
 
 _NEIGHBOURS = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])

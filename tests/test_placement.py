@@ -183,6 +183,27 @@ def test_dark_record_shrinks_where_a_lit_neighbour_disagrees():
     np.testing.assert_allclose(s_old, [0.8])
 
 
+def test_neighbour_check_judges_the_extrapolation_a_lookup_returns():
+    """The check compares what the render will see: a dim record (below the
+    floor, so checked) whose steep gradient would reach its lit neighbour's
+    value unclamped (0.9 + 3.1 = 4) but which a lookup clamps to 2 L = 1.8
+    disagrees with that neighbour (L = 4) and shrinks; with a neighbour of
+    L = 2.5 both views agree and nothing shrinks."""
+    from volcache.core.interpolation import RadianceCache
+    floor, tau = 1.0, 0.5
+    g = np.zeros((1, 3, 3))
+    g[0, :, 0] = 3.1 / 0.5
+    dim = make_records([[0, 0, 0]], [[0.9] * 3], grad=g, radii=[[1.0] * 3])
+    seen = float(RadianceCache(dim).lookup([[0.5, 0, 0]])[0][0] @ LUMA)
+    np.testing.assert_allclose(seen, 1.8)
+    for lit_L in (4.0, 2.5):
+        lit = make_records([[0.5, 0, 0]], [[lit_L] * 3], radii=[[0.1] * 3])
+        s_dim, s_lit = consistency_scales(dim, lit, tau, floor, r_min=1e-3)
+        disagree = abs(seen - lit_L) > tau * max(seen, lit_L)
+        np.testing.assert_allclose(s_dim, [0.5 if disagree else 1.0], rtol=1e-5)
+        np.testing.assert_allclose(s_lit, [1.0])
+
+
 def test_regions_do_not_cross_a_light():
     sc = lamp_box()
     # under the lamp's centre, above it, and far to the side
