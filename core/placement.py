@@ -105,6 +105,30 @@ patio 9.5e-3 / 1.056 off, 7.0e-3 / 1.038 at κ = 1, 6.2e-3 / 1.018 at
 κ = 0.5 (5.5x the time). It helps where gradients are noisy and costs where
 they are good, so it stays an option.
 
+Peak cap on the stored gradients (cache2, on: `peak_cap`). A record's
+first-order extrapolation keeps rising over its whole region, while its own
+quadratic model L + ∇L·d + dᵀHd/2, where concave along ∇L (λ_u = uᵀHu < 0,
+u = ∇L/|∇L|), rises by at most |∇L|²/(2|λ_u|). The integrated budget lets
+regions grow well past that peak (e at the boundary ≈ 0.6 ε_user (r_max/R)³,
+above 1 for the patio's multiple records), and then the extrapolation is too
+bright on both sides of the record, because a concave error has one sign:
+the patio's multiple cache was 1.11 of Cycles' Volume Indirect, with its
+first-order terms adding +12% to the zero-order interpolation (+0.23 L
+where the true change was +0.08 L, sampled lookups against estimates at 1024
+directions), and its gradients along ∇L 1.3-2.6x central differences of the
+estimator's value. So the stored gradient (all channels, one factor) is
+scaled until its largest first-order change over the region, |R Aᵀ ∇L|,
+equals that rise (`valid_region.peak_cap`, luminance); radii are unchanged.
+The record's own Hessian is the evidence, so records whose quadratic is flat
+or convex along ∇L keep their gradients, and single-scattering records (whose
+proxy misses lights under a grid cell) are in practice never capped. 100x75,
+16 spp, 256 directions, ε 0.25/0.75, seeds 1-3, against Cycles 1024 spp with
+the volume passes split: patio VolumeMultiple 1.106/1.111/1.116 -> 1.013/
+1.006/1.034 of Volume Indirect, volume RMSE 7.8/11.2/7.7e-3 -> 6.7/8.3/
+7.2e-3 (42 of 87 multiple records capped, median factor 0.11, seed 1);
+statues 1.13/1.71/1.45e-2 -> 1.02/1.71/1.46e-2 (132 of 399 capped), same
+records and time; fog_box (seed 2) multiple 1.069 -> 1.039.
+
 Radius limits. r_max = diag / 10 (valid_region.default_radius_limits).
 r_min defaults to the larger of diag / 2000 and the footprint of one pixel
 at the distance from the camera to the centre of the scene's bounds: a
@@ -122,7 +146,8 @@ import numpy as np
 from .errors import Cancelled, SceneError
 from .interpolation import RadianceCache, extrapolate
 from .records import Records
-from .valid_region import LUMA, default_radius_limits, first_order_regions, second_order_regions
+from .valid_region import (LUMA, default_radius_limits, first_order_regions, peak_cap,
+                           second_order_regions)
 
 CACHE_METHODS = ("cache1", "cache2-iso", "cache2-aniso")
 CACHES = ("single", "multiple")
@@ -152,6 +177,7 @@ class CacheParams:
     r_max: float
     max_ratio: float = DEFAULT_MAX_RATIO
     grad_bound: float | None = DEFAULT_GRAD_BOUND
+    peak_cap: bool = True     # second order: gradients capped at their quadratic's peak (docstring)
     floor: float = DEFAULT_FLOOR
     tau: float = DEFAULT_TAU
     midpoint: bool = True
@@ -238,6 +264,7 @@ def resolve_params(scene, settings, width, height):
                        eps=eps, r_min=r_min, r_max=r_max, r_check=r_check, r_cap=r_cap,
                        max_ratio=float(getattr(settings, "max_ratio", DEFAULT_MAX_RATIO)),
                        grad_bound=getattr(settings, "gradient_bound", DEFAULT_GRAD_BOUND),
+                       peak_cap=bool(getattr(settings, "peak_cap", True)),
                        floor=float(getattr(settings, "error_floor", DEFAULT_FLOOR)),
                        directions=int(settings.directions), steps=int(settings.record_steps),
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
@@ -272,6 +299,11 @@ def make_records(params, positions, est, floor_lum, which):
                                            anisotropic=params.anisotropic,
                                            max_ratio=params.max_ratio, grad=grad,
                                            kappa=params.grad_bound)
+        if params.peak_cap:
+            # the stored gradient's rise over the region <= its own quadratic's peak rise
+            s = peak_cap(axes, radii, np.einsum("c,nci->ni", LUMA, grad),
+                         np.einsum("c,ncij->nij", LUMA, hess))
+            grad = grad * s[:, None, None]
     return Records(position=positions, L=L, grad=grad, hess=hess, axes=axes, radii=radii), ok
 
 

@@ -39,6 +39,10 @@ channel (`scalar="worst"`). Luminance is the default because
   worst-channel regions keep blue at 0.92-1.05 eps. Use "worst" when
   colour-exact caching matters more than the record count.
 
+`peak_cap` limits a gradient rather than a region: the factor that keeps
+the first-order term within the rise of the record's own concave quadratic
+(placement's docstring has why and what it measured).
+
 Units: eps is an *integrated* error (relative error x volume), so it has the
 units of length^3: scaling a scene by s needs eps x s^3 for the same layout.
 
@@ -126,6 +130,24 @@ def gradient_bound(vec, R, Ls, g, kappa):
         bound = np.where(gi > 0, kappa * np.maximum(Ls, 0.0)[:, None] / np.where(gi > 0, gi, 1.0),
                          np.inf)
     return np.minimum(R, bound)
+
+
+def peak_cap(axes, radii, g, H):
+    """Scale factors (N,) in (0, 1] for gradients g (N,3) of a scalar with
+    Hessian H (N,3,3) and regions (axes, radii): where the record's own
+    quadratic model L + g.d + d^T H d / 2 is concave along g (lambda_u =
+    u^T H u < 0, u = g / |g|) it rises by at most |g|^2 / (2 |lambda_u|) (at
+    s* = |g| / |lambda_u| along u), and the scaled gradient's first-order term
+    never exceeds that rise anywhere in the region (its largest value there is
+    |R A^T g|). Elsewhere 1."""
+    g = np.asarray(g, np.float64)
+    gn = np.linalg.norm(g, axis=1)
+    u = g / np.where(gn > 0, gn, 1.0)[:, None]
+    lam_u = np.einsum("ni,nij,nj->n", u, 0.5 * (H + np.swapaxes(H, 1, 2)), u)
+    reach = np.linalg.norm(np.einsum("nji,nj->ni", axes, g) * radii, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rise = np.where(lam_u < 0, gn * gn / (2.0 * np.abs(lam_u)), np.inf)
+        return np.where(reach > rise, rise / reach, 1.0)
 
 
 def second_order_regions(L, hess, eps, r_min, r_max, *, anisotropic=True, max_ratio=10.0,

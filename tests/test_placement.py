@@ -204,6 +204,44 @@ def test_neighbour_check_judges_the_extrapolation_a_lookup_returns():
         np.testing.assert_allclose(s_lit, [1.0])
 
 
+def test_stored_gradients_do_not_extrapolate_past_the_fields_peak():
+    """Records of a concave field L = 1 - k |x - c|^2 / 2 (a bright core, as
+    multiple scattering in the middle of a medium) with exact derivatives:
+    the second-order regions grow past the peak c, where the first-order
+    term would keep rising; the stored gradient's largest first-order change
+    over the region (brute force over its boundary) stays within the field's
+    own rise L(c) - L(x_i). A convex field keeps its gradients."""
+    from volcache.core.estimator import CacheEstimate
+    from volcache.core.placement import CacheParams, make_records
+    rng = np.random.default_rng(2)
+    n, k, c = 40, 0.02, np.array([0.3, -0.2, 0.5])
+    x = c + rng.normal(size=(n, 3))
+    params = CacheParams(method="cache2-aniso", metric="second-order", anisotropic=True,
+                         eps_user={"multiple": 1.0}, eps={"multiple": 1.0}, r_min=1e-3,
+                         r_max=5.0, r_cap={"multiple": 5.0})
+    v = rng.normal(size=(3000, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    for sign in (-1.0, 1.0):
+        L = 1.0 + sign * 0.5 * k * ((x - c) ** 2).sum(axis=1)
+        g = sign * k * (x - c)
+        est = CacheEstimate(np.repeat(L[:, None], 3, 1), np.repeat(g[:, None], 3, 1),
+                            np.broadcast_to(sign * k * np.eye(3), (n, 3, 3, 3)).copy(),
+                            np.zeros((n, 3, 3)))
+        rec, ok = make_records(params, x, est, 0.0, "multiple")
+        assert ok.all()
+        if sign > 0:
+            np.testing.assert_array_equal(rec.grad, est.grad)
+            continue
+        d = np.einsum("nij,nj,mj->nmi", rec.axes, rec.radii, v)
+        first = np.einsum("nmi,ni->nm", d, rec.grad[:, 0]).max(axis=1)
+        rise = 1.0 - L
+        reach = np.linalg.norm(g, axis=1) * rec.radii[:, 2]   # unscaled gradient's reach (lower bound)
+        assert (reach > 1.5 * rise).sum() > n // 2            # regions do reach past the peak
+        assert (first <= rise * (1 + 1e-9)).all()
+        np.testing.assert_allclose(rec.grad[:, 0] / np.linalg.norm(rec.grad[:, 0], axis=1)[:, None],
+                                   g / np.linalg.norm(g, axis=1)[:, None], atol=1e-12)
+
+
 def test_regions_do_not_cross_a_light():
     sc = lamp_box()
     # under the lamp's centre, above it, and far to the side

@@ -6,7 +6,7 @@ import pytest
 
 from volcache.core.errors import SceneError
 from volcache.core.valid_region import (LUMA, default_radius_limits, first_order_regions,
-                                        second_order_regions)
+                                        peak_cap, second_order_regions)
 
 BIG = dict(r_min=1e-9, r_max=1e9)
 
@@ -135,6 +135,42 @@ def test_gradient_bound_limits_the_first_order_term_per_axis():
     # no gradient or no kappa: unchanged
     np.testing.assert_array_equal(second_order_regions(L, H, 0.05, 1e-4, 10.0, max_ratio=1e9,
                                                        grad=G)[1], R0)
+
+
+def ellipsoid_surface(axes, radii, m=4000, seed=3):
+    """m points on each record's region boundary, (N, m, 3) offsets."""
+    v = np.random.default_rng(seed).normal(size=(m, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    return np.einsum("nij,nj,mj->nmi", axes, radii, v)
+
+
+def test_peak_cap_keeps_the_first_order_rise_below_the_quadratics_peak():
+    """Brute force: over each region (points on its boundary, where a linear
+    term peaks) the capped gradient's first-order change never exceeds the
+    largest rise of the record's own quadratic L + g.d + d^T H d / 2 along
+    the gradient (a fine grid of s), and reaches it where the cap acts;
+    gradients along which the quadratic is not concave are left alone."""
+    rng = np.random.default_rng(11)
+    n = 200
+    axes = np.array([rotation(rng) for _ in range(n)])
+    radii = np.sort(rng.uniform(0.2, 3.0, (n, 3)), axis=1)
+    g = rng.normal(size=(n, 3)) * rng.uniform(0.01, 1.0, (n, 1))
+    A = rng.normal(size=(n, 3, 3))
+    H = 0.5 * (A + np.swapaxes(A, 1, 2)) * rng.uniform(0.01, 1.0, (n, 1, 1))
+    s = peak_cap(axes, radii, g, H)
+    gc = g * s[:, None]
+    first = np.einsum("nmi,ni->nm", ellipsoid_surface(axes, radii), gc).max(axis=1)
+    u = g / np.linalg.norm(g, axis=1)[:, None]
+    t = np.concatenate([[0.0], np.geomspace(1e-4, 1e4, 20001)])
+    quad = (np.linalg.norm(g, axis=1)[:, None] * t
+            + 0.5 * np.einsum("ni,nij,nj->n", u, H, u)[:, None] * t * t)
+    rise = quad.max(axis=1)                       # huge (the grid's end) where not concave
+    concave = np.einsum("ni,nij,nj->n", u, H, u) < 0
+    assert concave.any() and (~concave).any() and (s < 1).any()
+    assert (first <= rise * (1 + 1e-6)).all()
+    np.testing.assert_allclose(first[s < 1], rise[s < 1], rtol=1e-2)   # tight (boundary sampled)
+    np.testing.assert_array_equal(s[~concave], 1.0)
+    assert (s > 0).all() and (s <= 1).all()
 
 
 def test_isotropic_is_min_radius_sphere():
