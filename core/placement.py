@@ -116,7 +116,7 @@ the patio's multiple cache was 1.11 of Cycles' Volume Indirect, with its
 first-order terms adding +12% to the zero-order interpolation (+0.23 L
 where the true change was +0.08 L, sampled lookups against estimates at 1024
 directions), and its gradients along ∇L 1.3-2.6x central differences of the
-estimator's value. So the stored gradient (all channels, one factor) is
+estimator's value at 7 of 9 points. So the stored gradient (all channels, one factor) is
 scaled until its largest first-order change over the region, |R Aᵀ ∇L|,
 equals that rise (`valid_region.peak_cap`, luminance); radii are unchanged.
 The record's own Hessian is the evidence, so records whose quadratic is flat
