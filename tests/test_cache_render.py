@@ -321,3 +321,69 @@ def test_place_records_gives_the_renders_records(tmp_path):
     np.testing.assert_array_equal(a.combined, b.combined)
     with pytest.raises(SceneError, match="cache method"):
         place_records(sc, RenderSettings(method="pt"))
+
+
+def test_later_sweeps_offer_only_points_of_shrunk_regions():
+    """A placement sweep after the first re-offers only the points inside
+    regions the neighbour check shrank (cached._Shrunk); the records must be
+    exactly those of sweeps over every point, with fewer coverage queries."""
+    from volcache.core.integrators import cached
+    from volcache.volcache_addon.blend_io import load_blend
+    sc = load_blend(str(SAMPLES / "statues.blend"))
+    s = fast(resolution_scale=0.05, threads=1)
+    runs = []
+    for every in (False, True):
+        ses = cached._Session(sc, s, None)
+        try:
+            runs.append((ses.place(None, every_point=every), ses.sweeps,
+                         ses.placer.stats.coverage_queries, ses.placer.stats.shrunk_old))
+        finally:
+            ses.close()
+    (fil, sw_f, q_f, sh_f), (ref, sw_r, q_r, sh_r) = runs
+    assert sw_r >= 2 and sh_r > 0, "the scene must make the neighbour check sweep again"
+    assert (sw_f, sh_f) == (sw_r, sh_r)
+    for k in CACHES:
+        for name in ("position", "L", "grad", "radii", "axes"):
+            np.testing.assert_array_equal(getattr(fil[k], name), getattr(ref[k], name), err_msg=name)
+    assert q_f < q_r
+
+
+def test_shrunk_regions_are_the_regions_before_shrinking():
+    """cached._Shrunk remembers each shrunk record's region as it was when
+    first seen (for records made later: after the call that made them), and
+    `inside` is exactly the union of those regions (brute force)."""
+    from types import SimpleNamespace
+    from volcache.core.cache_index import brute_force_query
+    from volcache.core.integrators.cached import _Shrunk
+    rng = np.random.default_rng(3)
+
+    def recs(n):
+        q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+        return Records(position=rng.uniform(-1, 1, (n, 3)), L=np.ones((n, 3)),
+                       grad=np.zeros((n, 3, 3)), hess=np.zeros((n, 3, 3, 3)),
+                       axes=q, radii=rng.uniform(0.1, 0.4, (n, 3)))
+
+    placer = SimpleNamespace(rec={k: recs(20) for k in CACHES},
+                             stats=SimpleNamespace(shrunk_old=0))
+    sh = _Shrunk(placer)
+    old = {k: placer.rec[k].radii.copy() for k in CACHES}
+    # a call appends records to "single"; a later one shrinks old and new ones
+    placer.rec["single"] = placer.rec["single"].append(recs(10))
+    sh.update()
+    old["single"] = placer.rec["single"].radii.copy()
+    shrunk = {"single": [2, 25], "multiple": [7]}
+    for k, ids in shrunk.items():
+        placer.rec[k].radii[ids] *= 0.5
+    placer.stats.shrunk_old += 3
+    sh.update()
+    placer.rec["single"].radii[2] *= 0.5      # shrinking again keeps the first region
+    placer.stats.shrunk_old += 1
+    sh.update()
+    x = rng.uniform(-1.5, 1.5, (4000, 3))
+    want = np.zeros(len(x), bool)
+    for k, ids in shrunk.items():
+        r = placer.rec[k]
+        pi, _ = brute_force_query(x, r.position[ids], r.axes[ids], old[k][ids])
+        want[pi] = True
+    assert want.sum() > 20
+    np.testing.assert_array_equal(sh.inside(x), want)

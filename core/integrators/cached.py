@@ -264,6 +264,46 @@ class _PointLightsDirect:
         return rays
 
 
+class _Shrunk:
+    """The regions, before shrinking, of the records the neighbour check
+    shrank since this object was made (radii only ever shrink, so the first
+    radii seen bound every later region of a record)."""
+
+    def __init__(self, placer):
+        self.placer = placer
+        self.radii = {k: placer.rec[k].radii.copy() for k in CACHES}
+        self.seen = {k: np.zeros(len(placer.rec[k]), bool) for k in CACHES}
+        self.n_shrunk = placer.stats.shrunk_old
+        self.index = {}
+
+    def update(self):
+        """After each placement call: note the records that shrank and the
+        radii of the new ones (a record made and shrunk within one call
+        mattered only to that call's points, which the call covers)."""
+        from ..cache_index import CacheIndex
+        changed = self.placer.stats.shrunk_old != self.n_shrunk
+        self.n_shrunk = self.placer.stats.shrunk_old
+        for k in CACHES:
+            rec, r0 = self.placer.rec[k], self.radii[k]
+            n = len(r0)
+            if changed:
+                new = np.nonzero(~self.seen[k] & (rec.radii[:n] < r0).any(axis=1))[0]
+                if len(new):
+                    self.seen[k][new] = True
+                    self.index.setdefault(k, CacheIndex()).add(rec.position[new],
+                                                               rec.axes[new], r0[new])
+            if len(rec) > n:
+                self.radii[k] = np.concatenate([r0, rec.radii[n:]])
+                self.seen[k] = np.concatenate([self.seen[k], np.zeros(len(rec) - n, bool)])
+
+    def inside(self, x):
+        out = np.zeros(len(x), bool)
+        for idx in self.index.values():
+            pi, _ = idx.query(x)
+            out[pi] = True
+        return out
+
+
 def _plan(settings, W, H, points_per_ray):
     """The render's passes and batches: [(pass_i, m, b_i, start, stop)]."""
     n_pix = W * H
@@ -350,11 +390,19 @@ class _Session:
 
     # ---- phase 1: place records for every march point of the render. The
     # neighbour check may shrink older records and uncover points of batches
-    # already done: sweep again until a sweep shrinks none.
-    def place(self, cancel):
+    # already done: sweep again until a sweep shrinks none. A later sweep
+    # offers placement only the points inside a region that shrank since the
+    # previous sweep began (`_Shrunk`): every other point is still covered by
+    # the records that covered it when its batch was placed, so the records
+    # are those of a sweep over all points, for a fraction of the queries.
+    def place(self, cancel, every_point=False):
+        """every_point: offer placement every point in every sweep (the
+        reference the filtered sweeps must reproduce, for tests)."""
         t0 = time.perf_counter()
         placer, plan = self.placer, self.plan
         self.report(0.0, "placing records")
+        shrunk_now = _Shrunk(placer)
+        shrunk_before = None
         while True:
             self.sweeps += 1
             shrunk = placer.stats.shrunk_old
@@ -364,10 +412,15 @@ class _Session:
                     raise Cancelled()
                 mb = self.marcher.batch(pass_i, b_i, s0, s1, m)
                 self.n_points += len(mb.x)
-                placer.cover(mb.x, cancel)
+                x = mb.x
+                if shrunk_before is not None and not every_point:
+                    x = x[shrunk_before.inside(x) | shrunk_now.inside(x)]
+                placer.cover(x, cancel)   # called for every batch: its seeds count calls
+                shrunk_now.update()
                 self.report((i + 1) / len(plan), "placing records")
             if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
                 break
+            shrunk_before, shrunk_now = shrunk_now, _Shrunk(placer)
         self.t_place = time.perf_counter() - t0
         return placer.records()
 
