@@ -51,6 +51,8 @@ and hash probe rounds.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 _BITS = 19                      # cell coordinate bits per axis in a key
@@ -202,6 +204,7 @@ class CacheIndex:
         self._m32 = np.zeros((6, 0), np.float32)
         self._max_ratio = 1.0
         self.stats = {"queries": 0, "candidates": 0, "pairs": 0, "rechecked": 0, "rebuilds": 0}
+        self._stats_lock = threading.Lock()   # queries may run on several threads at once
         self._clear_entries()
 
     def _clear_entries(self):
@@ -502,10 +505,11 @@ class CacheIndex:
             ok = np.ones(len(keep), bool)
             ok[band] = d64 <= 1.0
             qi, ri, d2 = qi[ok], ri[ok], d2[ok]
-        self.stats["queries"] += m
-        self.stats["candidates"] += total
-        self.stats["rechecked"] += len(band)
-        self.stats["pairs"] += len(qi)
+        with self._stats_lock:
+            self.stats["queries"] += m
+            self.stats["candidates"] += total
+            self.stats["rechecked"] += len(band)
+            self.stats["pairs"] += len(qi)
         return qi + offset, ri, d2
 
     def coverage(self, points, weighted=False):

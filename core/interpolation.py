@@ -113,19 +113,28 @@ def interpolate(records, index, points, weight_kind="smooth", chunk=1 << 16, _co
     return L, wsum, wsum > 0
 
 
+SPLIT = 1 << 15     # fewest points per thread when a pool splits a lookup
+
+
 class RadianceCache:
     """Records and their index kept together, for placement and rendering:
 
     cache = RadianceCache(); cache.add(batch)          # a Records batch
     L, wsum, covered = cache.lookup(points)
     cache.coverage(points)                             # weight sums (placement)
+
+    With `pool` (a concurrent.futures executor), lookups and coverage
+    queries of many points are split among its threads: NumPy releases the
+    GIL in their gathers and arithmetic, and each point's sum runs in the
+    same order, so the results do not depend on the split.
     """
 
-    def __init__(self, records=None, weight_kind="smooth", **index_options):
+    def __init__(self, records=None, weight_kind="smooth", pool=None, **index_options):
         from .cache_index import CacheIndex
         from .records import Records
         weight(np.zeros(0), weight_kind)
         self.weight_kind = weight_kind
+        self.pool = pool
         self.records = Records.empty()
         self.index = CacheIndex(**index_options)
         self._cols = None
@@ -142,13 +151,25 @@ class RadianceCache:
         self._cols = None
         return ids
 
+    def _split(self, fn, points):
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        n = 1 if self.pool is None else min(self.pool._max_workers, len(points) // SPLIT)
+        if n < 2:
+            return fn(points)
+        res = list(self.pool.map(fn, np.array_split(points, n)))
+        if isinstance(res[0], tuple):
+            return tuple(np.concatenate([r[j] for r in res]) for j in range(len(res[0])))
+        return np.concatenate(res)
+
     def lookup(self, points):
         if self._cols is None:
             self._cols = _Columns(self.records)
-        return interpolate(self.records, self.index, points, self.weight_kind, _cols=self._cols)
+        return self._split(lambda p: interpolate(self.records, self.index, p, self.weight_kind,
+                                                 _cols=self._cols), points)
 
     def coverage(self, points):
         """Sum of this cache's interpolation weights at each point (0 = uncovered)."""
-        points = np.asarray(points, np.float64).reshape(-1, 3)
-        pi, _, d2 = self.index.query(points, return_d2=True)
-        return np.bincount(pi, weights=weight(d2, self.weight_kind), minlength=len(points))
+        def one(p):
+            pi, _, d2 = self.index.query(p, return_d2=True)
+            return np.bincount(pi, weights=weight(d2, self.weight_kind), minlength=len(p))
+        return self._split(one, points)

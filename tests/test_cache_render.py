@@ -387,3 +387,16 @@ def test_shrunk_regions_are_the_regions_before_shrinking():
         want[pi] = True
     assert want.sum() > 20
     np.testing.assert_array_equal(sh.inside(x), want)
+
+
+def test_threaded_lookups_give_the_same_image(monkeypatch):
+    """The render's cache lookups split the points among threads; the image
+    must not depend on it (each point's sum runs in the same order)."""
+    from volcache.core import interpolation
+    monkeypatch.setattr(interpolation, "SPLIT", 64)
+    sc = lamp_box()
+    one = render(sc, fast(threads=1))
+    two = render(sc, fast(threads=2))
+    assert one.stats["render_lookups"] > 4 * 64
+    for name in ("Combined", "VolumeSingle", "VolumeMultiple", "Coverage"):
+        np.testing.assert_array_equal(one.layers[name], two.layers[name], err_msg=name)

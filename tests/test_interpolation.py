@@ -139,6 +139,24 @@ def test_radiance_cache_incremental_and_coverage():
                                                                       pts[pi] - rec.position[ri]), 0))
 
 
+def test_a_thread_pool_splits_lookups_without_changing_them(monkeypatch):
+    from concurrent.futures import ThreadPoolExecutor
+    from volcache.core import interpolation
+    monkeypatch.setattr(interpolation, "SPLIT", 100)
+    rng = np.random.default_rng(6)
+    n = 200
+    rec = make(rng.random((n, 3)), rng.random((n, 3)) + 0.5, rng.normal(size=(n, 3, 3)) * 0.1,
+               axes=random_rotations(n, rng), radii=rng.uniform(0.05, 0.2, (n, 3)))
+    pts = rng.random((1000, 3))
+    alone = RadianceCache(rec)
+    with ThreadPoolExecutor(3) as pool:
+        shared = RadianceCache(rec, pool=pool)
+        for a, b in zip(alone.lookup(pts), shared.lookup(pts)):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(alone.coverage(pts), shared.coverage(pts))
+        assert shared.index.stats["queries"] == 2 * len(pts)   # every part counted once
+
+
 def test_mismatched_index_and_bad_weight():
     rec = make(np.zeros((2, 3)), np.ones((2, 3)), np.zeros((2, 3, 3)), radii=np.ones((2, 3)))
     idx = CacheIndex()

@@ -61,6 +61,7 @@ estimator calls and rays, march points.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -342,6 +343,8 @@ class _Session:
         self._last = 0.0
         self.warnings = list(scene.warnings)
         self.caster, self.geom = _geometry(scene, settings.threads)
+        self.pool = (ThreadPoolExecutor(settings.n_threads, thread_name_prefix="volcache-cache")
+                     if settings.n_threads > 1 else None)
         try:
             self._setup()
         except BaseException:
@@ -376,6 +379,8 @@ class _Session:
         self.sweeps = self.n_points = 0
 
     def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
         close = getattr(self.caster, "close", None)
         if close is not None:
             close()
@@ -431,8 +436,8 @@ class _Session:
         settings, plan, W, H = self.settings, self.plan, self.W, self.H
         seed = int(settings.seed) & 0xFFFFFFFF
         records = self.placer.records()
-        caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind)
-                  for k in CACHES}
+        caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind,
+                                   pool=self.pool) for k in CACHES}
         tracer, direct = self.tracer, self.direct
         self.direct_rays = self.queries = self.uncovered = 0
         film = Film(W, H)
