@@ -188,6 +188,10 @@ def _label(row):
         return f"{row['method']} = time of {row['equal_time_to']}"
     kind = "tol" if row["method"] == "cache1" else "eps"
     q = f" ratio<={row['max_ratio']:g}" if row.get("max_ratio") is not None else ""
+    if row.get("spp", 16) != 16:
+        q += f" {row['spp']}spp"
+    if (row.get("march_stride") or 1) > 1:
+        q += f" stride={row['march_stride']}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -316,6 +320,9 @@ def main(argv=None):
                     help="cache2-iso at only the first N --eps pairs (default 1)")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the cache runs")
     ap.add_argument("--directions", type=int, default=256, help="directions per record")
+    ap.add_argument("--march-stride", type=int, default=None,
+                    help="the cache runs' march stride (core/integrators/cached.py; default: "
+                         "the renderer's)")
     ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
     ap.add_argument("--no-equal-time", action="store_true",
                     help="skip Cycles at the cache runs' times (e.g. for --max-ratio studies)")
@@ -416,6 +423,8 @@ def main(argv=None):
 
         for method, (es, em), max_ratio in runs:
             extra = {} if max_ratio is None else {"max_ratio": max_ratio}
+            if args.march_stride is not None:
+                extra["march_stride"] = args.march_stride
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -424,6 +433,7 @@ def main(argv=None):
             sec = time.perf_counter() - t
             st = r.stats
             row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
+                       march_stride=st["march_stride"],
                        directions=args.directions, seconds=sec, placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),

@@ -61,6 +61,7 @@ class RenderSettings:
     directions: int = 1024             # sphere-grid directions per record estimate
     record_steps: int = 16             # march strata per direction of a record estimate
     march_step: float | None = None    # camera-ray march step (m); 0/None: from scene and sigma_t
+    march_stride: int | None = None    # each camera sample looks up every k-th step; 0/None: 1
     radius_min: float | None = None    # record radius limits (m); 0/None: from the scene
     radius_max: float | None = None
     error_floor: float = 0.05          # metric uses max(L, floor x the cache's mean L)
@@ -89,6 +90,10 @@ class RenderSettings:
                                  f"got {self.directions}")
             if int(self.record_steps) < 2:
                 raise SceneError("record steps: at least 2 march steps per direction")
+            if self.march_stride is not None and not (
+                    float(self.march_stride) == int(self.march_stride) and self.march_stride >= 0):
+                raise SceneError(f"march stride must be a whole number >= 1 (0 = 1), got "
+                                 f"{self.march_stride}")
             for name in ("march_step", "radius_min", "radius_max"):
                 v = getattr(self, name)
                 if v is not None and not (np.isfinite(v) and v >= 0):

@@ -61,11 +61,14 @@ def test_record_free_setting_gives_the_path_tracers_answer():
         assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
 
 
-def test_one_record_is_integrated_exactly_along_the_camera_rays(tmp_path):
+@pytest.mark.parametrize("stride", [1, 4, 3])
+def test_one_record_is_integrated_exactly_along_the_camera_rays(tmp_path, stride):
     """A loaded cache with one single-scattering record covering the whole
     fog box (and a black multiple one): nothing is placed, and each pixel is
     the pixel average of ∫ T(s) (L + ∇L·(x(s) - x_0)) ds over the ray's
-    in-medium part, computed here in closed form on a 12x12 sub-pixel grid."""
+    in-medium part, computed here in closed form on a 12x12 sub-pixel grid.
+    With a march stride each sample takes every k-th step (k = 3 does not
+    divide the 64 samples: the classes' random start keeps it unbiased)."""
     sc = lamp_box(occluder=False, floor=False)
     sc.lights = []
     x0 = np.array([0.1, -0.2, 1.0])
@@ -75,7 +78,8 @@ def test_one_record_is_integrated_exactly_along_the_camera_rays(tmp_path):
     save_cache(path, {"single": one_record(x0, L0, g, 3.0),
                       "multiple": one_record(x0, [0, 0, 0], np.zeros((3, 3)), 3.0)},
                {"method": "cache2-aniso"})
-    r = render(sc, fast(spp=64, load_records=str(path), march_step=0.05))
+    r = render(sc, fast(spp=64, load_records=str(path), march_step=0.05, march_stride=stride))
+    assert r.stats["march_stride"] == stride
     assert r.stats["records_new"] == {"single": 0, "multiple": 0}
     img = r.layers["VolumeSingle"].astype(np.float64)
     assert np.all(r.layers["VolumeMultiple"] == 0) and np.all(r.layers["Surface"] == 0)
@@ -244,6 +248,8 @@ def test_settings_the_cache_methods_refuse():
         render(sc, fast(load_records="/nonexistent/cache.npz"))
     with pytest.raises(SceneError, match="gradient bound must be > 0"):
         render(sc, fast(gradient_bound=0.0))
+    with pytest.raises(SceneError, match="march stride must be a whole number >= 1"):
+        render(sc, fast(march_stride=2.5))
 
 
 def test_cancel_stops_placement():
