@@ -411,6 +411,28 @@ class CacheIndex:
         self._tbits, self._tkey, self._tstart, self._tcount = bits, tkey, tstart, tcount
         self._probes = probes  # longest probe sequence: lookups never need more
 
+    def shrink(self, ids, radii):
+        """Give records `ids` the smaller `radii` (each axis at most its old
+        radius). Their entries stay: the cells listed for the old region
+        contain the new one, and the exact test uses the new radii, so the
+        answers are those of an index built anew (brute force), without
+        rebuilding it."""
+        ids = np.asarray(ids, np.intp).reshape(-1)
+        radii = np.asarray(radii, np.float64).reshape(-1, 3)
+        if len(ids) != len(radii):
+            raise ValueError("CacheIndex.shrink: ids and radii differ in length")
+        if not len(ids):
+            return
+        if not ((radii > 0).all() and (radii <= self._radii[ids] * (1 + 1e-12)).all()):
+            raise ValueError("CacheIndex.shrink: radii must be > 0 and no larger than before")
+        self._radii = self._radii.copy()   # arrays are replaced, never mutated (see add)
+        self._radii[ids] = radii
+        self._m64 = self._m64.copy()
+        self._m64[:, ids] = ellipsoid_matrices(self._axes[ids], radii).T
+        self._m32 = self._m64.astype(np.float32)
+        self._m32[3:] *= 2.0
+        self._max_ratio = max(self._max_ratio, float((radii.max(axis=1) / radii.min(axis=1)).max()))
+
     # -- queries
     def query(self, points, return_d2=False):
         """Every (point_idx, record_idx) with the point inside the record's

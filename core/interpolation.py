@@ -29,6 +29,8 @@ and `covered` is False; the renderer (or placement) decides what to do.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 WEIGHTS = ("smooth", "ward")
@@ -150,6 +152,14 @@ class RadianceCache:
         self.records = self.records.append(batch)
         self._cols = None
         return ids
+
+    def shrink(self, ids, radii):
+        """Records `ids` get the smaller `radii` (the neighbour check's
+        shrinking), without rebuilding the index."""
+        self.index.shrink(ids, radii)
+        new = self.records.radii.copy()
+        new[np.asarray(ids, np.intp)] = radii
+        self.records = dataclasses.replace(self.records, radii=new)
 
     def _split(self, fn, points):
         points = np.asarray(points, np.float64).reshape(-1, 3)

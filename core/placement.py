@@ -754,13 +754,15 @@ class Placer:
                         rec.radii *= s_new[:, None]
                         self.stats.shrunk_new += int((s_new < 1).sum())
                     if (s_old < 1).any():
+                        ids = np.nonzero(s_old < 1)[0]
+                        shrunk = self.rec[k].subset(ids)     # their regions before shrinking
                         self.rec[k].radii *= s_old[:, None]
-                        self.stats.shrunk_old += int((s_old < 1).sum())
+                        self.stats.shrunk_old += len(ids)
                         old_shrunk = True
+                        if self._rc[k] is not None:
+                            self._rc[k].shrink(ids, self.rec[k].radii[ids])
                     self.rec[k] = self.rec[k].append(rec)
-                    if old_shrunk:
-                        self._rc[k] = None
-                    elif self._rc[k] is not None:
+                    if self._rc[k] is not None:
                         self._rc[k].add(rec)
                     added[k] += len(rec)
                     self.stats.new_records[k] += len(rec)
@@ -780,9 +782,13 @@ class Placer:
                 finer = np.clip(np.maximum(scale[k][p] + 1, rung), 0, len(self.ladder) - 1)
                 scale[k][p] = np.where(rung > self.k_rmin, finer, np.minimum(finer, self.k_rmin))
                 # what is still uncovered: only the new records can have changed
-                # it, unless older records shrank
+                # it, and the older records that shrank, inside their old regions
                 if old_shrunk:
-                    still = np.nonzero(self._coverage(x, self.cache(k)) <= 0)[0]
+                    from .cache_index import CacheIndex
+                    was = CacheIndex()
+                    was.add(shrunk)
+                    cand = np.union1d(p, was.query(x)[0])
+                    still = cand[self._coverage(x[cand], self.cache(k)) <= 0]
                 elif len(rec):
                     c = self._coverage(x[p], RadianceCache(rec, weight_kind=self.params.weight_kind))
                     still = p[c <= 0]

@@ -58,6 +58,37 @@ def test_matches_brute_force_with_incremental_insertion(kw):
     assert idx.stats["rechecked"] > 0
 
 
+@pytest.mark.parametrize("kw", [dict(), dict(mode="levels")])
+def test_shrink_matches_brute_force_with_the_new_radii(kw):
+    """The neighbour check shrinks records in place: queries after `shrink`
+    (and after later insertions) return the brute-force pairs of the new
+    radii, including points near the new boundaries; growing is refused."""
+    rng = np.random.default_rng(11)
+    pos, axes, radii = random_records(400, rng, 0.02, 0.2)
+    idx = CacheIndex(**kw)
+    idx.add(pos, axes, radii)
+    ids = rng.choice(len(pos), 150, replace=False)
+    radii = radii.copy()
+    radii[ids] *= rng.uniform(0.2, 0.9, (len(ids), 1))
+    idx.shrink(ids, radii[ids])
+    pts = np.concatenate([rng.uniform(-0.2, 1.2, (3000, 3)),
+                          near_boundary(pos[ids], axes[ids], radii[ids], rng, 1000, 1e-6)])
+    assert pairs(*idx.query(pts)) == pairs(*brute_force_query(pts, pos, axes, radii))
+    p2, a2, r2 = random_records(100, rng, 0.02, 0.2)
+    idx.add(p2, a2, r2)
+    pos, axes, radii = np.concatenate([pos, p2]), np.concatenate([axes, a2]), np.concatenate([radii, r2])
+    pts = np.concatenate([rng.uniform(-0.2, 1.2, (3000, 3)),
+                          near_boundary(pos[ids], axes[ids], radii[ids], rng, 1000, 1e-6)])
+    got = pairs(*idx.query(pts))
+    want = pairs(*brute_force_query(pts, pos, axes, radii))
+    assert got == want, f"{len(got - want)} extra, {len(want - got)} missing"
+    _, _, d2 = idx.query(pts, return_d2=True)
+    pi, ri = brute_force_query(pts, pos, axes, radii)
+    assert len(d2) == len(pi)
+    with pytest.raises(ValueError, match="no larger than before"):
+        idx.shrink(ids[:1], radii[ids[:1]] * 1.5)
+
+
 def test_far_from_origin_and_aliased_cells():
     rng = np.random.default_rng(3)
     pos, axes, radii = random_records(200, rng, origin=1e4)  # float32 offsets stay precise
