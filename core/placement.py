@@ -581,12 +581,14 @@ class Placer:
     """The two caches and the machinery that fills them where points need it."""
 
     def __init__(self, scene, params, caster, geom, seed=0, loaded=None, estimators=None,
-                 single_filter=None):
+                 single_filter=None, pool=None):
         """`single_filter(points, CacheEstimate) -> CacheEstimate` edits the
         single cache's estimates before records are made (the renderer
-        removes the point and spot lights it computes directly)."""
+        removes the point and spot lights it computes directly). `pool`: an
+        executor whose threads share the coverage queries."""
         from .estimator import EstimatorSettings, RecordEstimator
         self.single_filter = single_filter
+        self.pool = pool
         self.scene = scene
         self.params = params
         self.geom = geom
@@ -628,7 +630,8 @@ class Placer:
     def cache(self, k):
         """The RadianceCache (records + index) of cache k, rebuilt when records shrank."""
         if self._rc[k] is None:
-            self._rc[k] = RadianceCache(self.rec[k], weight_kind=self.params.weight_kind)
+            self._rc[k] = RadianceCache(self.rec[k], weight_kind=self.params.weight_kind,
+                                        pool=self.pool)
         return self._rc[k]
 
     def _floor(self, which, new_L):
@@ -790,7 +793,8 @@ class Placer:
                     cand = np.union1d(p, was.query(x)[0])
                     still = cand[self._coverage(x[cand], self.cache(k)) <= 0]
                 elif len(rec):
-                    c = self._coverage(x[p], RadianceCache(rec, weight_kind=self.params.weight_kind))
+                    c = self._coverage(x[p], RadianceCache(rec, weight_kind=self.params.weight_kind,
+                                                           pool=self.pool))
                     still = p[c <= 0]
                 else:
                     still = p

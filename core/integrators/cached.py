@@ -411,7 +411,8 @@ class _Session:
         self.tracer = _Tracer(scene, settings, caster, geom)
         self.direct = _PointLightsDirect(self.tracer.lights, caster, geom)
         self.placer = Placer(scene, self.params, caster, geom, seed=settings.seed, loaded=loaded,
-                             single_filter=self.direct.strip if self.direct else None)
+                             single_filter=self.direct.strip if self.direct else None,
+                             pool=self.pool)
         self.t_place = self.t_render = 0.0
         self.sweeps = self.n_points = 0
 
