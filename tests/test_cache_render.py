@@ -61,28 +61,32 @@ def test_record_free_setting_gives_the_path_tracers_answer():
         assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
 
 
-@pytest.mark.parametrize("stride", [1, 4, 3])
-def test_one_record_is_integrated_exactly_along_the_camera_rays(tmp_path, stride):
+@pytest.mark.parametrize("stride, which", [(1, "single"), (4, "single"), (3, "single"),
+                                           (1, "multiple"), (3, "multiple")])
+def test_one_record_is_integrated_exactly_along_the_camera_rays(tmp_path, stride, which):
     """A loaded cache with one single-scattering record covering the whole
     fog box (and a black multiple one): nothing is placed, and each pixel is
     the pixel average of ∫ T(s) (L + ∇L·(x(s) - x_0)) ds over the ray's
     in-medium part, computed here in closed form on a 12x12 sub-pixel grid.
     With a march stride each sample takes every k-th step (k = 3 does not
-    divide the 64 samples: the classes' random start keeps it unbiased)."""
+    divide the 64 samples: the classes' random start keeps it unbiased); the
+    multiple cache, looked up at every MULTIPLE_EVERY-th point, too."""
     sc = lamp_box(occluder=False, floor=False)
     sc.lights = []
     x0 = np.array([0.1, -0.2, 1.0])
     L0 = np.array([1.0, 0.5, 0.25])
     g = np.array([[0.2, -0.1, 0.3], [0.1, 0.1, 0.1], [0.0, 0.05, -0.05]])
     path = tmp_path / "one.npz"
-    save_cache(path, {"single": one_record(x0, L0, g, 3.0),
-                      "multiple": one_record(x0, [0, 0, 0], np.zeros((3, 3)), 3.0)},
+    other = "multiple" if which == "single" else "single"
+    save_cache(path, {which: one_record(x0, L0, g, 3.0),
+                      other: one_record(x0, [0, 0, 0], np.zeros((3, 3)), 3.0)},
                {"method": "cache2-aniso"})
     r = render(sc, fast(spp=64, load_records=str(path), march_step=0.05, march_stride=stride))
     assert r.stats["march_stride"] == stride
     assert r.stats["records_new"] == {"single": 0, "multiple": 0}
-    img = r.layers["VolumeSingle"].astype(np.float64)
-    assert np.all(r.layers["VolumeMultiple"] == 0) and np.all(r.layers["Surface"] == 0)
+    layer = {"single": "VolumeSingle", "multiple": "VolumeMultiple"}
+    img = r.layers[layer[which]].astype(np.float64)
+    assert np.all(r.layers[layer[other]] == 0) and np.all(r.layers["Surface"] == 0)
     # reference: closed form per sub-pixel ray through the convex box
     W, H, n = sc.width, sc.height, 12
     jj, ii, sy, sx = np.meshgrid(np.arange(H), np.arange(W), np.arange(n), np.arange(n),
@@ -226,7 +230,11 @@ def test_layers_stats_and_records():
     st = r.stats
     assert st["records"] == {k: len(r.records[k]) for k in CACHES}
     assert st["records"]["single"] > 0 and st["records"]["multiple"] > 0
-    assert st["uncovered_lookups"] == 0 and st["render_lookups"] == 2 * st["march_points"]
+    assert st["uncovered_lookups"] == 0
+    per = st["render_lookups_per_cache"]
+    assert per["single"] == st["march_points"] and sum(per.values()) == st["render_lookups"]
+    from volcache.core.integrators.cached import MULTIPLE_EVERY
+    assert abs(per["multiple"] * MULTIPLE_EVERY / st["march_points"] - 1) < 0.15, per
     assert st["cache_queries"] >= st["render_lookups"]
     assert st["time_placing"] > 0 and st["time_rendering"] > 0
     assert phases[0] == "placing records" and phases[-1] == "rendering"

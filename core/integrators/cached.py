@@ -48,10 +48,13 @@ same order.
 
 Layers: "Surface", "VolumeSingle", "VolumeMultiple" as the path tracer
 (path-traced contributions keep the tracer's own layer), "Combined", and
-"Coverage": per pixel, the mean over its march points of the single (R) and
+"Coverage": per pixel, the mean over its lookups of the single (R) and
 multiple (G) caches' interpolation weight sums, and (B) the fraction of
-those points that no record covered in some cache (0 after a complete
-placement).
+its lookups that found no record (0 after a complete placement). The
+multiple cache is looked up at every k_m-th point of a ray's march, k_m =
+MULTIPLE_EVERY // march stride (weight k_m, from a start the pixel's samples
+take in turn): it varies slowly, and its lookups cost more (its larger
+regions overlap more).
 
 Stats: record counts per cache (loaded, new, total), placing vs rendering
 time, cache queries (render lookups and placement coverage queries),
@@ -76,6 +79,7 @@ from .path_tracer import PASS_SPP, PROGRESS_EVERY, _geometry, _Tracer
 STEPS_PER_DIAGONAL = 64    # default march step: diag / 64 ...
 STEP_OPTICAL = 0.25        # ... and at most 0.25 mean free paths
 MAX_POINTS_PER_BATCH = 1 << 20
+MULTIPLE_EVERY = 4         # the multiple cache is looked up at every 4th march step
 MAX_SWEEPS = 4             # placement passes over the render's rays (see phase 1)
 TAIL_OFFSETS = 8.0         # t_tail = t_hit - 8 ray offsets / max(|cos|, MIN_TAIL_COS)
 MIN_TAIL_COS = 0.05
@@ -115,7 +119,7 @@ class MarchBatch:
     """One batch of camera rays and their march points (all arrays)."""
 
     __slots__ = ("pixel", "sample", "o", "d", "tmax", "t_tail", "traced", "escaped", "T_tail",
-                 "ray", "x", "w", "starts", "ends")
+                 "ray", "q", "x", "w", "starts", "ends")
 
 
 class _Marcher:
@@ -135,7 +139,7 @@ class _Marcher:
         self.world = geom.kind == "world"
         self.stride = int(stride)
 
-    def stride_class(self, pass_i, pixel, sample):
+    def stride_class(self, pass_i, pixel, sample, k=None):
         """The step class (0 .. stride-1) of each camera sample: consecutive
         samples of a pixel take consecutive classes (a pass of m samples,
         m a multiple of the stride, visits every step of the march equally
@@ -146,8 +150,19 @@ class _Marcher:
         h ^= h >> np.uint64(29)
         h *= np.uint64(0xBF58476D1CE4E5B9)
         h ^= h >> np.uint64(32)
-        start = (h % np.uint64(self.stride)).astype(np.int64)
-        return (start + np.asarray(sample, np.int64)) % self.stride
+        k = self.stride if k is None else int(k)
+        start = (h % np.uint64(k)).astype(np.int64)
+        return (start + np.asarray(sample, np.int64)) % k
+
+    def every(self, mb, pass_i, k):
+        """A mask of about 1/k of the batch's march points: every k-th point
+        of each ray from a start that consecutive samples of a pixel take in
+        turn (as the stride's classes, from another hash), so each point is
+        chosen with probability 1/k (weight k keeps the march unbiased)."""
+        if k <= 1:
+            return np.ones(len(mb.ray), bool)
+        start = self.stride_class(pass_i + 0x5EED, mb.pixel, mb.sample, k)
+        return (mb.q + start[mb.ray]) % k == 0
 
     def _sphere_exit(self, o, d):
         oc = o - self.centre
@@ -189,7 +204,7 @@ class _Marcher:
         mb.starts = mb.ends = None
         if not self.medium:
             mb.T_tail = np.ones((n, 3))
-            mb.ray = np.zeros(0, np.int64)
+            mb.ray = mb.q = np.zeros(0, np.int64)
             mb.x = np.zeros((0, 3))
             mb.w = np.zeros((0, 3))
             return mb
@@ -217,7 +232,7 @@ class _Marcher:
         t, found = self.geom.locate(starts[ray], ends[ray], s)
         keep = found & (b > a)
         ray, s, t, wlen = ray[keep], s[keep], t[keep], k * (b - a)[keep]
-        mb.ray = ray
+        mb.ray, mb.q = ray, q[keep]
         mb.x = o[ray] + d[ray] * t[:, None]
         mb.w = wlen[:, None] * np.exp(-self.sigma_t[None, :] * s[:, None])
         return mb
@@ -478,11 +493,12 @@ class _Session:
                                    pool=self.pool) for k in CACHES}
         tracer, direct = self.tracer, self.direct
         self.direct_rays = self.queries = self.uncovered = 0
+        self.lookups = {k: 0 for k in CACHES}
         film = Film(W, H)
         previews = PreviewThrottle(preview)
         n_pix = W * H
         cov_sum = np.zeros((n_pix, 3))
-        cov_cnt = np.zeros(n_pix)
+        cov_cnt = np.zeros((n_pix, 2))   # points that looked up the single, the multiple cache
         bg = tracer.lights.background
         pass_now = plan[0][0] if plan else 0
         for i, (pass_i, m, b_i, s0, s1) in enumerate(plan):
@@ -496,21 +512,25 @@ class _Session:
             N = len(mb.pixel)
             acc = PathAccumulator(N)
             if len(mb.x):
-                res = lookup(caches, mb.x)
-                self.queries += 2 * len(mb.x)
-                for li, k in ((1, "single"), (2, "multiple")):
-                    val = mb.w * res[k][0]
+                # the multiple cache is smooth: it is looked up at every
+                # MULTIPLE_EVERY-th step of the march (docs/cache.md §4)
+                km = max(1, MULTIPLE_EVERY // self.stride)
+                sel = np.nonzero(self.marcher.every(mb, pass_i, km))[0]
+                for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
+                    pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
+                    L, ws, ok = caches[k].lookup(pts)
+                    self.queries += len(pts)
+                    self.lookups[k] += len(pts)
+                    val = (mb.w if idx is None else mb.w[idx]) * L * wk
                     for c in range(3):
-                        acc.values[li, :, c] += np.bincount(mb.ray, weights=val[:, c], minlength=N)
-                bad = ~res["single"][2]
-                if "multiple" in self.placer.active:
-                    bad |= ~res["multiple"][2]
-                self.uncovered += int(bad.sum())
-                px = mb.pixel[mb.ray]
-                cov_sum[:, 0] += np.bincount(px, weights=res["single"][1], minlength=n_pix)
-                cov_sum[:, 1] += np.bincount(px, weights=res["multiple"][1], minlength=n_pix)
-                cov_sum[:, 2] += np.bincount(px, weights=bad.astype(float), minlength=n_pix)
-                cov_cnt += np.bincount(px, minlength=n_pix)
+                        acc.values[li, :, c] += np.bincount(ray, weights=val[:, c], minlength=N)
+                    px = mb.pixel[ray]
+                    bad = (~ok).astype(float) if (k == "single" or k in self.placer.active) \
+                        else np.zeros(len(ok))
+                    self.uncovered += int(bad.sum())
+                    cov_sum[:, li - 1] += np.bincount(px, weights=ws, minlength=n_pix)
+                    cov_sum[:, 2] += np.bincount(px, weights=bad, minlength=n_pix)
+                    cov_cnt[:, li - 1] += np.bincount(px, minlength=n_pix)
             if direct:
                 rng_d = np.random.default_rng([seed, pass_i, b_i, 0xDE17A])
                 self.direct_rays += direct.add(mb, rng_d, acc.values[1])
@@ -532,7 +552,8 @@ class _Session:
             self.report((i + 1) / len(plan), "rendering")
         film.end_pass()
         layers = film.layers()
-        cov = np.where(cov_cnt[:, None] > 0, cov_sum / np.maximum(cov_cnt, 1)[:, None], 0.0)
+        n_look = np.stack([cov_cnt[:, 0], cov_cnt[:, 1], cov_cnt.sum(axis=1)], axis=1)
+        cov = np.where(n_look > 0, cov_sum / np.maximum(n_look, 1), 0.0)
         layers["Coverage"] = cov.reshape(H, W, 3).astype(np.float32)
         self.t_render = time.perf_counter() - t0
         return layers
@@ -557,6 +578,7 @@ class _Session:
             "records_new": dict(ps.new_records),
             "cache_queries": queries + ps.coverage_queries,
             "render_lookups": queries,
+            "render_lookups_per_cache": dict(getattr(self, "lookups", {})),
             "placement_coverage_queries": ps.coverage_queries,
             "march_points": self.n_points,
             "placement_sweeps": self.sweeps,
