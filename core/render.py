@@ -67,6 +67,7 @@ class RenderSettings:
     error_floor: float = 0.05          # metric uses max(L, floor x the cache's mean L)
     max_ratio: float = 10.0            # anisotropic regions: longest / shortest axis cap
     gradient_bound: float | None = None  # cache2: radii <= this x L / |grad L| per axis; None: off
+    peak_cap: bool = True              # cache2: gradients capped at their quadratic's peak rise
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):

@@ -260,6 +260,19 @@ def test_settings_the_cache_methods_refuse():
         render(sc, fast(march_stride=2.5))
 
 
+def test_peak_cap_can_be_turned_off():
+    """RenderSettings.peak_cap reaches placement; off, the records keep the
+    estimator's gradients (some of which the cap scales down)."""
+    from volcache.core.placement import resolve_params
+    sc = lamp_box()
+    assert resolve_params(sc, fast(), 8, 8).peak_cap
+    assert not resolve_params(sc, fast(peak_cap=False), 8, 8).peak_cap
+    on, off = (render(sc, fast(peak_cap=p)) for p in (True, False))
+    g_on, g_off = (np.linalg.norm(r.records["multiple"].grad, axis=(1, 2)) for r in (on, off))
+    n = min(len(g_on), len(g_off))
+    assert not np.array_equal(g_on[:n], g_off[:n])
+
+
 def test_cancel_stops_placement():
     sc = lamp_box()
     calls = []
