@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from volcache.core.errors import Cancelled, SceneError
-from volcache.core.integrators.cached import lookup
 from volcache.core.interpolation import RadianceCache
 from volcache.core.placement import CACHES
 from volcache.core.records import Records, load_cache, save_cache
@@ -120,7 +119,7 @@ def test_renderer_lookup_is_exact_under_one_record_and_continuous_at_a_boundary(
     caches = {"single": RadianceCache(rec), "multiple": empty}
     rng = np.random.default_rng(0)
     p = rng.uniform(-1, 1, (3000, 3))
-    out = lookup(caches, p)
+    out = {k: c.lookup(p) for k, c in caches.items()}   # what the renderer calls
     L, w, cov = out["single"]
     inside = (p ** 2).sum(1) < 0.8 ** 2 * (1 - 1e-9)
     want = rec.L + np.clip(p @ rec.grad[0].T, -rec.L, rec.L)  # interpolation.extrapolate's clamp
@@ -134,7 +133,7 @@ def test_renderer_lookup_is_exact_under_one_record_and_continuous_at_a_boundary(
     caches = {"single": RadianceCache(two), "multiple": empty}
     for h in (1e-3, 1e-4):
         x = np.c_[np.arange(0.5, 1.0, h), np.zeros(int(round(0.5 / h))), np.zeros(int(round(0.5 / h)))]
-        Lx = lookup(caches, x)["single"][0]
+        Lx = caches["single"].lookup(x)[0]
         jump = np.abs(np.diff(Lx, axis=0)).max()
         assert jump < 50 * h, (h, jump)        # a seam would be ~2 at any h
 

@@ -373,11 +373,6 @@ def _plan(settings, W, H, points_per_ray):
     return out
 
 
-def lookup(caches, points):
-    """Both caches' interpolated radiance at points: {name: (L, wsum, covered)}."""
-    return {k: caches[k].lookup(points) for k in CACHES}
-
-
 class _Session:
     """What both phases share: geometry, caches, the render's rays."""
 
@@ -492,7 +487,7 @@ class _Session:
         caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind,
                                    pool=self.pool) for k in CACHES}
         tracer, direct = self.tracer, self.direct
-        self.direct_rays = self.queries = self.uncovered = 0
+        self.direct_rays = self.uncovered = 0
         self.lookups = {k: 0 for k in CACHES}
         film = Film(W, H)
         previews = PreviewThrottle(preview)
@@ -519,14 +514,12 @@ class _Session:
                 for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
                     pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
                     L, ws, ok = caches[k].lookup(pts)
-                    self.queries += len(pts)
                     self.lookups[k] += len(pts)
                     val = (mb.w if idx is None else mb.w[idx]) * L * wk
                     for c in range(3):
                         acc.values[li, :, c] += np.bincount(ray, weights=val[:, c], minlength=N)
                     px = mb.pixel[ray]
-                    bad = (~ok).astype(float) if (k == "single" or k in self.placer.active) \
-                        else np.zeros(len(ok))
+                    bad = (~ok).astype(float) if k in self.placer.active else np.zeros(len(ok))
                     self.uncovered += int(bad.sum())
                     cov_sum[:, li - 1] += np.bincount(px, weights=ws, minlength=n_pix)
                     cov_sum[:, 2] += np.bincount(px, weights=bad, minlength=n_pix)
@@ -562,7 +555,8 @@ class _Session:
         settings, params, placer = self.settings, self.params, self.placer
         records = placer.records()
         ps = placer.stats
-        queries = getattr(self, "queries", 0)
+        lookups = dict(getattr(self, "lookups", {}))
+        queries = sum(lookups.values())
         st = {
             "method": settings.method,
             "spp": int(settings.spp),
@@ -578,7 +572,7 @@ class _Session:
             "records_new": dict(ps.new_records),
             "cache_queries": queries + ps.coverage_queries,
             "render_lookups": queries,
-            "render_lookups_per_cache": dict(getattr(self, "lookups", {})),
+            "render_lookups_per_cache": lookups,
             "placement_coverage_queries": ps.coverage_queries,
             "march_points": self.n_points,
             "placement_sweeps": self.sweeps,
