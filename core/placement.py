@@ -143,6 +143,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .cache_index import CacheIndex
 from .errors import Cancelled, SceneError
 from .interpolation import RadianceCache, extrapolate
 from .records import Records
@@ -628,7 +629,8 @@ class Placer:
         return dict(self.rec)
 
     def cache(self, k):
-        """The RadianceCache (records + index) of cache k, rebuilt when records shrank."""
+        """The RadianceCache (records + index) of cache k, built on first use
+        and then kept in step: new records are added, shrunk ones shrunk."""
         if self._rc[k] is None:
             self._rc[k] = RadianceCache(self.rec[k], weight_kind=self.params.weight_kind,
                                         pool=self.pool)
@@ -787,7 +789,6 @@ class Placer:
                 # what is still uncovered: only the new records can have changed
                 # it, and the older records that shrank, inside their old regions
                 if old_shrunk:
-                    from .cache_index import CacheIndex
                     was = CacheIndex()
                     was.add(shrunk)
                     cand = np.union1d(p, was.query(x)[0])
