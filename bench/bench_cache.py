@@ -17,7 +17,10 @@ For each scene:
    (placing + rendering) | records (single/multiple) | RMSE | relMSE | mean
    ratio, of Combined and of the volume light (our VolumeSingle +
    VolumeMultiple against Cycles' Volume Direct + Volume Indirect passes:
-   what the caches replace; the cache methods path-trace surfaces at --spp);
+   what the caches replace; the cache methods path-trace surfaces at --spp),
+   and per layer (VolumeSingle against Volume Direct, VolumeMultiple against
+   Volume Indirect: a bias of one cache shows there first) where the stored
+   reference has them (--refresh-ref renders an older one anew);
    runs: cache2-aniso and cache2-iso at each --eps pair (integrated errors in
    units of (diagonal / 10)^3, core/placement.py), cache1 at each --tol pair
    (Jarosz 2008: R = tol L / |grad L|);
@@ -71,6 +74,9 @@ REFS = HERE / "refs"
 FIGURES = ROOT / "docs" / "figures"
 SCENES = ("fog_box", "statues", "patio", "world_fog")
 KEYS = ("Combined", "Volume")
+# per volume layer against Cycles' passes (single = Volume Direct, multiple =
+# Volume Indirect): in references made since they were added
+LAYER_KEYS = ("VolumeSingle", "VolumeMultiple")
 
 
 def _import():
@@ -91,7 +97,8 @@ def _import():
 
 def _ours(layers):
     return {"Combined": layers["Combined"][..., :3].astype(np.float64),
-            "Volume": (layers["VolumeSingle"] + layers["VolumeMultiple"]).astype(np.float64)}
+            "Volume": (layers["VolumeSingle"] + layers["VolumeMultiple"]).astype(np.float64),
+            **{k: layers[k].astype(np.float64) for k in LAYER_KEYS}}
 
 
 def _read_cycles_exr(path):
@@ -103,8 +110,9 @@ def _read_cycles_exr(path):
         for p in f.parts:
             for name, c in p.channels.items():
                 ch[name.split(".", 1)[-1]] = np.asarray(c.pixels, np.float64)
-    return {"Combined": ch["Combined"][..., :3],
-            "Volume": ch["Volume Direct"][..., :3] + ch["Volume Indirect"][..., :3]}
+    direct, indirect = ch["Volume Direct"][..., :3], ch["Volume Indirect"][..., :3]
+    return {"Combined": ch["Combined"][..., :3], "Volume": direct + indirect,
+            "VolumeSingle": direct, "VolumeMultiple": indirect}
 
 
 def cycles(blend, scale, threads, seed, spp=None, time_limit=None):
@@ -138,14 +146,16 @@ def cycles(blend, scale, threads, seed, spp=None, time_limit=None):
         return _read_cycles_exr(sc.render.filepath), sec
 
 
-def reference(name, scale, spp, seed, threads):
+def reference(name, scale, spp, seed, threads, refresh=False):
     """Cycles at `spp` as two halves of spp/2 with seeds `seed`, `seed + 1`,
-    cached on disk: {key: (half a, half b)}, seconds."""
+    cached on disk: {key: (half a, half b)}, seconds. References stored
+    before the per-layer keys existed give KEYS only (refresh: render anew)."""
     blend = SAMPLES / f"{name}.blend"
     path = REFS / f"{name}_{int(round(100 * scale))}pct_cycles{spp}spp_seed{seed}.npz"
-    if path.exists():
+    if path.exists() and not refresh:
         z = np.load(path)
-        return {k: (z[k + "_a"], z[k + "_b"]) for k in KEYS}, float(z["seconds"])
+        return ({k: (z[k + "_a"], z[k + "_b"]) for k in KEYS + LAYER_KEYS if k + "_a" in z},
+                float(z["seconds"]))
     halves, sec = [], 0.0
     for k in (0, 1):
         img, s = cycles(blend, scale, threads, seed + k, spp=spp // 2)
@@ -153,8 +163,9 @@ def reference(name, scale, spp, seed, threads):
         sec += s
     REFS.mkdir(exist_ok=True)
     np.savez_compressed(path, seconds=sec,
-                        **{f"{k}_{h}": halves[i][k] for k in KEYS for i, h in enumerate("ab")})
-    return {k: (halves[0][k], halves[1][k]) for k in KEYS}, sec
+                        **{f"{k}_{h}": halves[i][k] for k in KEYS + LAYER_KEYS
+                           for i, h in enumerate("ab")})
+    return {k: (halves[0][k], halves[1][k]) for k in KEYS + LAYER_KEYS}, sec
 
 
 def errors(img, ref, floor=0.0):
@@ -324,6 +335,9 @@ def main(argv=None):
                     help="the cache runs' march stride (core/integrators/cached.py; default: "
                          "the renderer's)")
     ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
+    ap.add_argument("--refresh-ref", action="store_true",
+                    help="render the Cycles reference anew (e.g. to add the per-layer passes "
+                         "to one stored before they were kept)")
     ap.add_argument("--no-equal-time", action="store_true",
                     help="skip Cycles at the cache runs' times (e.g. for --max-ratio studies)")
     ap.add_argument("--pt-equal-time", action="store_true",
@@ -377,7 +391,8 @@ def main(argv=None):
                 json.dump(rows, f, indent=1)
 
     for name in args.scenes:
-        halves, rsec = reference(name, scale, args.ref_spp, 1000 + args.seed, args.threads)
+        halves, rsec = reference(name, scale, args.ref_spp, 1000 + args.seed, args.threads,
+                                 refresh=args.refresh_ref)
         ref = {k: 0.5 * (a + b) for k, (a, b) in halves.items()}
         ref_rmse = {k: float(np.sqrt(np.mean((a - b) ** 2)) / 2) for k, (a, b) in halves.items()}
         scene = load_blend(str(SAMPLES / f"{name}.blend"))
@@ -385,17 +400,24 @@ def main(argv=None):
         print(f"\n{name} {W}x{H}: reference Cycles {args.ref_spp} spp ({rsec:.0f} s), its own "
               f"RMSE ~{ref_rmse['Combined']:.1e} (volume ~{ref_rmse['Volume']:.1e}), mean "
               f"{ref['Combined'].mean():.4g}", flush=True)
+        layers = all(k in ref for k in LAYER_KEYS)
         print(f"{'method':<34} {'seconds':>16} {'records s/m':>13} {'RMSE':>9} {'RMSE-ref':>9} "
               f"{'relMSE':>9} {'mean':>6} | volume: {'RMSE':>9} {'RMSE-ref':>9} {'relMSE':>9} "
-              f"{'mean':>6}", flush=True)
+              f"{'mean':>6}" + (f" | single: {'RMSE-ref':>9} {'mean':>6} | multiple: "
+                                f"{'RMSE-ref':>9} {'mean':>6}" if layers else
+                                "   (reference without the per-layer passes: --refresh-ref)"),
+              flush=True)
 
         def measure(imgs):
-            return {k: errors(imgs[k], ref[k], ref_rmse[k]) for k in KEYS}
+            return {k: errors(imgs[k], ref[k], ref_rmse[k]) for k in ref}
 
         def cols(e):
-            return (f"{e['Combined'][0]:9.2e} {e['Combined'][3]:9.2e} {e['Combined'][1]:9.2e} "
-                    f"{e['Combined'][2]:6.3f} | {e['Volume'][0]:9.2e} {e['Volume'][3]:9.2e} "
-                    f"{e['Volume'][1]:9.2e} {e['Volume'][2]:6.3f}")
+            out = (f"{e['Combined'][0]:9.2e} {e['Combined'][3]:9.2e} {e['Combined'][1]:9.2e} "
+                   f"{e['Combined'][2]:6.3f} | {e['Volume'][0]:9.2e} {e['Volume'][3]:9.2e} "
+                   f"{e['Volume'][1]:9.2e} {e['Volume'][2]:6.3f}")
+            for k in LAYER_KEYS if layers else ():
+                out += f" | {'':8}{e[k][3]:9.2e} {e[k][2]:6.3f}"
+            return out
 
         base = dict(scene=name, width=W, height=H, threads=args.threads,
                     reference=dict(renderer="cycles", spp=args.ref_spp, seconds=rsec,
