@@ -203,6 +203,8 @@ def _label(row):
         q += f" {row['spp']}spp"
     if (row.get("march_stride") or 1) > 1:
         q += f" stride={row['march_stride']}"
+    if row.get("single_scattering") == "direct":
+        q += f" direct={row['direct_samples']}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -335,6 +337,11 @@ def main(argv=None):
                     help="the cache runs' march stride (core/integrators/cached.py; default: "
                          "the renderer's)")
     ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
+    ap.add_argument("--single-scattering", choices=("cache", "direct"), default=None,
+                    help="the cache runs' single scattering: cached (the paper, the default) or "
+                         "estimated directly along the camera rays (RenderSettings)")
+    ap.add_argument("--direct-samples", type=int, default=None,
+                    help="with --single-scattering direct: light samples per camera ray")
     ap.add_argument("--refresh-ref", action="store_true",
                     help="render the Cycles reference anew (e.g. to add the per-layer passes "
                          "to one stored before they were kept)")
@@ -447,6 +454,10 @@ def main(argv=None):
             extra = {} if max_ratio is None else {"max_ratio": max_ratio}
             if args.march_stride is not None:
                 extra["march_stride"] = args.march_stride
+            if args.single_scattering is not None:
+                extra["single_scattering"] = args.single_scattering
+            if args.direct_samples is not None:
+                extra["direct_samples"] = args.direct_samples
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -456,6 +467,7 @@ def main(argv=None):
             st = r.stats
             row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
                        march_stride=st["march_stride"],
+                       single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        directions=args.directions, seconds=sec, placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),

@@ -582,11 +582,12 @@ class Placer:
     """The two caches and the machinery that fills them where points need it."""
 
     def __init__(self, scene, params, caster, geom, seed=0, loaded=None, estimators=None,
-                 single_filter=None, pool=None):
+                 single_filter=None, pool=None, cache_single=True):
         """`single_filter(points, CacheEstimate) -> CacheEstimate` edits the
         single cache's estimates before records are made (the renderer
         removes the point and spot lights it computes directly). `pool`: an
-        executor whose threads share the coverage queries."""
+        executor whose threads share the coverage queries. cache_single=False:
+        no single-scattering records (the renderer estimates it directly)."""
         from .estimator import EstimatorSettings, RecordEstimator
         self.single_filter = single_filter
         self.pool = pool
@@ -609,7 +610,8 @@ class Placer:
         self.est_full, self.est_single = estimators
         # the multiple cache exists only when a path may scatter again after
         # its first scatter (bounce limits), as the path tracer's layers
-        self.active = ["single"] + (["multiple"] if self.est_full.multiple_allowed else [])
+        self.active = ((["single"] if cache_single else [])
+                       + (["multiple"] if self.est_full.multiple_allowed else []))
         self.rec = {k: Records.empty() for k in CACHES}
         self._rc = {k: None for k in CACHES}
         self.n_loaded = {k: 0 for k in CACHES}
@@ -717,7 +719,8 @@ class Placer:
                 r, g = thin(x[pend[k]], self.ladder[scale[k][pend[k]]], self.origin)
                 reps[k], groups[k] = pend[k][r], g
             rep_m = np.unique(reps["multiple"]) if "multiple" in reps else np.zeros(0, np.int64)
-            rep_s_only = np.setdiff1d(reps["single"], rep_m)
+            rep_s_only = (np.setdiff1d(reps["single"], rep_m) if "single" in reps
+                          else np.zeros(0, np.int64))
             t0 = time.perf_counter()
             ests = {}
             for tag, est, idx in ((0, self.est_full, rep_m), (1, self.est_single, rep_s_only)):

@@ -68,6 +68,8 @@ class RenderSettings:
     max_ratio: float = 10.0            # anisotropic regions: longest / shortest axis cap
     gradient_bound: float | None = None  # cache2: radii <= this x L / |grad L| per axis; None: off
     peak_cap: bool = True              # cache2: gradients capped at their quadratic's peak rise
+    single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
+    direct_samples: int = 4            # "direct": light samples per camera ray and light
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):
@@ -91,6 +93,11 @@ class RenderSettings:
                                  f"got {self.directions}")
             if int(self.record_steps) < 2:
                 raise SceneError("record steps: at least 2 march steps per direction")
+            if self.single_scattering not in ("cache", "direct"):
+                raise SceneError(f"single scattering '{self.single_scattering}' is not "
+                                 "supported (choose 'cache' or 'direct')")
+            if int(self.direct_samples) < 1:
+                raise SceneError(f"direct samples must be at least 1, got {self.direct_samples}")
             if self.march_stride is not None and not (
                     float(self.march_stride) == int(self.march_stride) and self.march_stride >= 0):
                 raise SceneError(f"march stride must be a whole number >= 1 (0 = 1), got "

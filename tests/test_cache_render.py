@@ -60,6 +60,35 @@ def test_record_free_setting_gives_the_path_tracers_answer():
         assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
 
 
+@pytest.mark.parametrize("sun", [False, True])
+def test_direct_single_scattering_gives_the_path_tracers_answer(sun):
+    """single_scattering="direct": no single records; the light reaching the
+    fog straight from the area light (and a sun with a disk, sampled by
+    in-medium length) is estimated along the camera rays, and every layer
+    matches the path tracer within noise (image means, two seeds each; the
+    multiple cache record-free, as above, so that only the direct estimate
+    is on trial)."""
+    from volcache.core.scene import SunLight
+    sc = lamp_box()
+    if sun:
+        sc.lights = sc.lights + [SunLight(direction=np.array([0.3, -0.4, 0.866]),
+                                          irradiance=np.array([2.0, 1.5, 1.0]), angle=0.05,
+                                          name="Sun")]
+    res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4,
+                           single_scattering="direct", direct_samples=4, seed=s))
+           for s in (1, 2)]
+    for r in res:
+        assert r.stats["records"]["single"] == 0 and r.stats["records"]["multiple"] > 0
+        assert r.stats["render_lookups_per_cache"]["single"] == 0
+    pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
+    for layer in ("VolumeSingle", "VolumeMultiple", "Combined"):
+        c = np.array([r.layers[layer][..., :3].mean() for r in res])
+        p = np.array([r.layers[layer][..., :3].mean() for r in pt])
+        noise = np.hypot(*np.abs(np.diff([c, p], axis=1)).ravel()) + 0.01 * p.mean()
+        assert abs(c.mean() - p.mean()) < 3 * noise, (layer, c, p)
+        assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
+
+
 @pytest.mark.parametrize("stride, which", [(1, "single"), (4, "single"), (3, "single"),
                                            (1, "multiple"), (3, "multiple")])
 def test_one_record_is_integrated_exactly_along_the_camera_rays(tmp_path, stride, which):
@@ -255,6 +284,10 @@ def test_settings_the_cache_methods_refuse():
         render(sc, fast(load_records="/nonexistent/cache.npz"))
     with pytest.raises(SceneError, match="gradient bound must be > 0"):
         render(sc, fast(gradient_bound=0.0))
+    with pytest.raises(SceneError, match="single scattering 'both' is not supported"):
+        render(sc, fast(single_scattering="both"))
+    with pytest.raises(SceneError, match="direct samples must be at least 1"):
+        render(sc, fast(single_scattering="direct", direct_samples=0))
     with pytest.raises(SceneError, match="march stride must be a whole number >= 1"):
         render(sc, fast(march_stride=2.5))
 

@@ -36,6 +36,16 @@ box filter, as the path tracer's) is split at a distance t_tail:
 Nothing else is cached: light objects stay invisible to camera rays, as in
 the path tracer.
 
+single_scattering="direct" (an option; the paper, and the default, cache
+both): no single-scattering cache; `_PointLightsDirect` estimates the
+single scattering of every light along [0, t_tail], `direct_samples`
+distance samples per ray and light (equiangular toward lights with a
+position, uniform in-medium length for the sun and the World), and only the
+multiple cache is placed and looked up. Per volume layer the single cache
+was what lost to Cycles at equal time (docs/cache.md §7.6): next-event
+estimation along the camera ray has no interpolation error, and skipping
+the single records (90% of statues' records) removes most of placement.
+
 Placement (`core/placement.py`) is driven by exactly the march points of the
 render: a first phase generates every batch of camera rays of the render
 (seeded by (seed, pass, batch)) and places records until all their march
@@ -249,11 +259,14 @@ class _PointLightsDirect:
     The records' single cache holds the other lights (`strip` removes the
     estimator's closed-form point/spot terms from them)."""
 
-    def __init__(self, lights, caster, geom):
+    def __init__(self, lights, caster, geom, every_light=False, samples=1):
         from ..lights import PointSampler
         self.lights = lights
         self.caster, self.geom = caster, geom
-        self.idx = [i for i, l in enumerate(lights.lights) if isinstance(l, PointSampler)]
+        # every_light (single_scattering="direct"): all lights, no single cache
+        self.idx = [i for i, l in enumerate(lights.lights)
+                    if every_light or isinstance(l, PointSampler)]
+        self.samples = max(1, int(samples)) if every_light else 1
         self.sigma_s = np.asarray(geom.sigma_s, np.float64)
         self.sigma_t = np.asarray(geom.sigma_t, np.float64)
 
@@ -279,6 +292,12 @@ class _PointLightsDirect:
 
     def add(self, mb, rng, out):
         """Add the estimate per ray to out (N, 3)."""
+        rays = 0
+        for _ in range(self.samples):
+            rays += self._add(mb, rng, out, 1.0 / self.samples)
+        return rays
+
+    def _add(self, mb, rng, out, scale):
         from ..sampling import INV_4PI, equiangular_sample, equiangular_setup
         from .path_tracer import _length_upto
         if mb.starts is None:
@@ -287,16 +306,24 @@ class _PointLightsDirect:
         rays = 0
         for i in self.idx:
             light = self.lights.lights[i]
-            c = np.broadcast_to(light.c, (n, 3))
-            setup = equiangular_setup(mb.o, mb.d, c, mb.starts, mb.ends)
-            t, p_eq = equiangular_sample(rng.random((n, 2)), setup)
-            ok = (setup[4] > 0) & (p_eq > 0) & np.isfinite(t)
+            if self.lights.equiangular[i]:   # toward the light's centre
+                c = np.broadcast_to(light.c, (n, 3))
+                setup = equiangular_setup(mb.o, mb.d, c, mb.starts, mb.ends)
+                t, p_eq = equiangular_sample(rng.random((n, 2)), setup)
+                ok = (setup[4] > 0) & (p_eq > 0) & np.isfinite(t)
+            else:                            # distant lights: uniform in-medium length
+                with np.errstate(invalid="ignore"):
+                    Lm = np.where(np.isfinite(mb.starts), mb.ends - mb.starts, 0.0).sum(axis=1)
+                t, found = self.geom.locate(mb.starts, mb.ends, rng.random(n) * Lm)
+                with np.errstate(divide="ignore"):
+                    p_eq = np.where(Lm > 0, 1.0 / Lm, 0.0)
+                ok = found & (Lm > 0) & np.isfinite(t)
             m = np.nonzero(ok)[0]
             if not len(m):
                 continue
             x = mb.o[m] + mb.d[m] * t[m, None]
-            wi, dist, L, pdf, _, _, _ = self.lights.sample(x, np.zeros_like(x), None,
-                                                           np.zeros((len(m), 2)),
+            u = np.zeros((len(m), 2)) if light.delta else rng.random((len(m), 2))
+            wi, dist, L, pdf, _, _, _ = self.lights.sample(x, np.zeros_like(x), None, u,
                                                            k=np.full(len(m), i))
             sel = self.lights.select[i]
             good = (pdf > 0) & (L.max(axis=1) > 0)
@@ -304,7 +331,7 @@ class _PointLightsDirect:
             if not len(m):
                 continue
             s_in = _length_upto(mb.starts[m], mb.ends[m], t[m])
-            val = (self.sigma_s[None, :] * INV_4PI * L * (sel / pdf)[:, None]
+            val = (self.sigma_s[None, :] * INV_4PI * L * (scale * sel / pdf)[:, None]
                    * np.exp(-self.sigma_t[None, :] * s_in[:, None]) / p_eq[m][:, None])
             vis = ~self.caster.occluded(x, wi, dist)
             rays += len(m)
@@ -419,10 +446,12 @@ class _Session:
         diag = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
         self.plan = _plan(settings, self.W, self.H, np.ceil(diag / step / self.stride) + 1)
         self.tracer = _Tracer(scene, settings, caster, geom)
-        self.direct = _PointLightsDirect(self.tracer.lights, caster, geom)
+        direct = settings.single_scattering == "direct"
+        self.direct = _PointLightsDirect(self.tracer.lights, caster, geom, every_light=direct,
+                                         samples=settings.direct_samples)
         self.placer = Placer(scene, self.params, caster, geom, seed=settings.seed, loaded=loaded,
-                             single_filter=self.direct.strip if self.direct else None,
-                             pool=self.pool)
+                             single_filter=self.direct.strip if self.direct and not direct
+                             else None, pool=self.pool, cache_single=not direct)
         self.t_place = self.t_render = 0.0
         self.sweeps = self.n_points = 0
 
@@ -512,6 +541,8 @@ class _Session:
                 km = max(1, MULTIPLE_EVERY // self.stride)
                 sel = np.nonzero(self.marcher.every(mb, pass_i, km))[0]
                 for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
+                    if k not in self.placer.active:
+                        continue
                     pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
                     L, ws, ok = caches[k].lookup(pts)
                     self.lookups[k] += len(pts)
