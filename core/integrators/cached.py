@@ -19,7 +19,7 @@ box filter, as the path tracer's) is split at a distance t_tail:
   emitter straight to that scatter ("VolumeSingle") and everything after
   ("VolumeMultiple"), except the single scattering of point and spot
   lights, which is not cached but estimated along the same part of the ray
-  by one equiangular sample per ray and light (`_PointLightsDirect`: it is
+  by one equiangular sample per ray and light (`_DirectLights`: it is
   singular at the light, 1/d², and a spot cone's edge cuts it);
 - from t_tail on, the path tracer itself (`path_tracer._Tracer.trace`)
   traces the rest of the camera path from the point o + t_tail d, with its
@@ -37,7 +37,7 @@ Nothing else is cached: light objects stay invisible to camera rays, as in
 the path tracer.
 
 single_scattering="direct" (an option; the paper, and the default, cache
-both): no single-scattering cache; `_PointLightsDirect` estimates the
+both): no single-scattering cache; `_DirectLights` estimates the
 single scattering of every light along [0, t_tail], `direct_samples`
 distance samples per ray and light (equiangular toward lights with a
 position, uniform in-medium length for the sun and the World), and only the
@@ -248,10 +248,11 @@ class _Marcher:
         return mb
 
 
-class _PointLightsDirect:
-    """Single scattering from point and spot lights along the cached part of
-    the camera rays, computed directly (not cached): one equiangular distance
-    sample per ray and light (Kulla & Fajardo 2012) on the ray's in-medium
+class _DirectLights:
+    """Single scattering from point and spot lights (with every_light: from
+    every light) along the cached part of the camera rays, computed directly
+    (not cached): one equiangular distance sample per ray and light (Kulla &
+    Fajardo 2012; `samples` of them with every_light) on the ray's in-medium
     intervals of [0, t_tail], a shadow ray, the medium's transmittance both
     ways. Their in-scattering is singular at the light (1/d²) and cut by the
     spot cone's edge: no finite set of records with first-order
@@ -447,7 +448,7 @@ class _Session:
         self.plan = _plan(settings, self.W, self.H, np.ceil(diag / step / self.stride) + 1)
         self.tracer = _Tracer(scene, settings, caster, geom)
         direct = settings.single_scattering == "direct"
-        self.direct = _PointLightsDirect(self.tracer.lights, caster, geom, every_light=direct,
+        self.direct = _DirectLights(self.tracer.lights, caster, geom, every_light=direct,
                                          samples=settings.direct_samples)
         self.placer = Placer(scene, self.params, caster, geom, seed=settings.seed, loaded=loaded,
                              single_filter=self.direct.strip if self.direct and not direct
