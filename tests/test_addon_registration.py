@@ -121,6 +121,13 @@ def test_settings_map_to_the_core(registered):
     assert (s.method, s.spp, s.seed, s.threads, s.time_budget) == ("pt", 7, 42, 1, None)
     p.time_budget = 2.5
     assert to_render_settings(p).time_budget == 2.5
+    p.method = next(i for i, c in CORE_METHOD.items() if c == "cache2-aniso")
+    assert to_render_settings(p).single_scattering == "cache"
+    p.single_scattering, p.direct_samples = "DIRECT", 12
+    s = to_render_settings(p)
+    assert (s.single_scattering, s.direct_samples) == ("direct", 12)
+    p.single_scattering = "CACHE"
+    p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:
             p.method = ident

@@ -116,6 +116,10 @@ BAD = [
     (["render", "SCENE", "-o", "out.exr", "--method", "magic"], "argument --method: invalid choice: 'magic'"),
     (["render", "SCENE", "-o", "out.exr", "--time-budget", "-1"], "argument --time-budget"),
     (["render", "SCENE", "-o", "out.exr", "--resolution-scale", "0"], "argument --resolution-scale"),
+    (["render", "SCENE", "-o", "out.exr", "--single-scattering", "both"],
+     "argument --single-scattering: invalid choice: 'both'"),
+    (["render", "SCENE", "-o", "out.exr", "--direct-samples", "0"],
+     "argument --direct-samples: '0' is out of range (an integer >= 1)"),
     (["render", "SCENE", "-o", "nowhere/out.exr"], "the folder '{tmp}/nowhere' does not exist"),
     (["render", "SCENE", "-o", "afile/out.exr"], "the folder '{tmp}/afile' does not exist"),
     (["render", "SCENE", "-o", "out.exr", "--stats-json", "nowhere/s.json"], "stats JSON"),
@@ -194,6 +198,13 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
     assert st["settings"]["spp"] == 7 and st["resolution"] == [12, 8]
     assert st["scene_counts"]["triangles"]["container_boundaries"] == 12
     assert st["warnings"] == tiny_scene().warnings + ["light 'x' was ignored"]
+    # the cache options reach the core
+    rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
+                   "cache2-aniso", "--single-scattering", "direct", "--direct-samples", "9",
+                   "--quiet"])
+    assert rc == 0
+    assert (calls[-1].method, calls[-1].single_scattering, calls[-1].direct_samples) == \
+        ("cache2-aniso", "direct", 9)
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

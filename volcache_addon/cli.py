@@ -113,6 +113,14 @@ def build_parser():
     c.add_argument("--directions", type=_number(int, 8, what="an integer >= 8"),
                    default=d.directions, metavar="N",
                    help=f"directions traced per cache record (default: {d.directions})")
+    c.add_argument("--single-scattering", choices=("cache", "direct"), default=d.single_scattering,
+                   help="cache: the paper's single-scattering cache (default); direct: light "
+                        "sampled along each camera ray instead, only multiple scattering cached "
+                        "(faster and more accurate on the sample scenes, docs/cache.md §8)")
+    c.add_argument("--direct-samples", type=_number(int, 1, what="an integer >= 1"),
+                   default=d.direct_samples, metavar="N",
+                   help=f"with --single-scattering direct: light samples per camera ray and "
+                        f"light (default: {d.direct_samples})")
     c.add_argument("--march-step", type=_number(float, 0, what="a length >= 0"), default=None,
                    metavar="M", help="camera-ray march step in scene units (default: from the "
                                      "scene size and the medium's density)")
@@ -387,6 +395,8 @@ def cmd_render(args):
     if cache_method:
         cache_kw = dict(eps_single=args.eps_single, eps_multiple=args.eps_multiple,
                         directions=args.directions, march_step=args.march_step,
+                        single_scattering=args.single_scattering,
+                        direct_samples=args.direct_samples,
                         radius_min=args.radius_min, radius_max=args.radius_max,
                         load_records=args.load_records)
     settings = core_render.RenderSettings(

@@ -110,6 +110,19 @@ def _annotations():
                         "light and how that light changes nearby. More directions give "
                         "steadier records and smoother shadows in the fog, at a cost "
                         "proportional to the count"),
+        "single_scattering": EnumProperty(
+            name="Single Scattering",
+            items=[("CACHE", "Cache", "Cache the light reaching the fog straight from the "
+                    "lamps, as the paper does"),
+                   ("DIRECT", "Direct", "Sample the lamps along each camera ray instead and "
+                    "cache only the light that bounced: faster and more accurate on the "
+                    "sample scenes")],
+            default="CACHE",
+            description="How the light reaching the fog straight from the lamps is computed"),
+        "direct_samples": IntProperty(
+            name="Direct Samples", default=4, min=1, max=1024, soft_max=64,
+            description="With Direct single scattering: lamp samples per camera ray and "
+                        "lamp. More give smoother light shafts at a cost per sample"),
         "march_step": FloatProperty(
             name="March Step", default=0.1, min=1e-4, max=100.0, soft_min=0.005,
             soft_max=2.0, subtype='DISTANCE', unit='LENGTH', precision=3,
@@ -176,6 +189,7 @@ CACHE_FIELDS = {
     "eps_single": "eps_single",
     "eps_multiple": "eps_multiple",
     "directions": "directions",
+    "direct_samples": "direct_samples",
     "march_step": "march_step",
     "radius_min": "radius_min",
     "radius_max": "radius_max",
@@ -212,6 +226,7 @@ def to_render_settings(props, **overrides):
                              f"field(s) {', '.join(missing)}; the add-on and core disagree")
         for prop, field in CACHE_FIELDS.items():
             kw[field] = getattr(props, prop)
+        kw["single_scattering"] = props.single_scattering.lower()
     kw.update(overrides)
     settings = core_render.RenderSettings(**kw)
     settings.validate()

@@ -116,6 +116,12 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         col.prop(props, "eps_multiple")
         col = layout.column(align=True)
         col.prop(props, "directions")
+        col = layout.column(align=True)
+        col.prop(props, "single_scattering")
+        sub = col.column()
+        sub.active = props.single_scattering == "DIRECT"
+        sub.prop(props, "direct_samples")
+        col = layout.column(align=True)
         col.prop(props, "march_step")
         col = layout.column(align=True)
         col.prop(props, "radius_min")
