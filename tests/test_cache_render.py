@@ -80,6 +80,7 @@ def test_direct_single_scattering_gives_the_path_tracers_answer(sun):
     for r in res:
         assert r.stats["records"]["single"] == 0 and r.stats["records"]["multiple"] > 0
         assert r.stats["render_lookups_per_cache"]["single"] == 0
+        assert (r.stats["single_scattering"], r.stats["direct_samples"]) == ("direct", 4)
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     for layer in ("VolumeSingle", "VolumeMultiple", "Combined"):
         c = np.array([r.layers[layer][..., :3].mean() for r in res])

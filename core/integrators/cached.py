@@ -611,6 +611,8 @@ class _Session:
             "uncovered_lookups": getattr(self, "uncovered", 0),
             "march_step": self.step,
             "march_stride": self.stride,
+            "single_scattering": settings.single_scattering,
+            "direct_samples": int(settings.direct_samples),
             "eps_user": params.eps_user,
             "eps": params.eps,
             "radius_min": params.r_min,
