@@ -129,7 +129,7 @@ class MarchBatch:
     """One batch of camera rays and their march points (all arrays)."""
 
     __slots__ = ("pixel", "sample", "o", "d", "tmax", "t_tail", "traced", "escaped", "T_tail",
-                 "ray", "q", "x", "w", "starts", "ends")
+                 "ray", "q", "x", "w", "starts", "ends", "Lm")
 
 
 class _Marcher:
@@ -211,7 +211,7 @@ class _Marcher:
         mb.pixel, mb.sample, mb.o, mb.d, mb.tmax, mb.t_tail = pixel, j % m, o, d, tmax, t_tail
         mb.traced = hit | cut
         mb.escaped = ~mb.traced
-        mb.starts = mb.ends = None
+        mb.starts = mb.ends = mb.Lm = None
         if not self.medium:
             mb.T_tail = np.ones((n, 3))
             mb.ray = mb.q = np.zeros(0, np.int64)
@@ -222,6 +222,7 @@ class _Marcher:
         mb.starts, mb.ends = starts, ends
         with np.errstate(invalid="ignore"):
             Lm = np.where(np.isfinite(starts), ends - starts, 0.0).sum(axis=1)
+        mb.Lm = Lm          # in-medium length of [0, t_tail]
         mb.T_tail = np.exp(-self.sigma_t[None, :] * Lm[:, None])
         # stratified jittered steps over the in-medium length [0, Lm]; with a
         # stride k a ray takes every k-th step from its class c (weight k)
@@ -313,8 +314,7 @@ class _DirectLights:
                 t, p_eq = equiangular_sample(rng.random((n, 2)), setup)
                 ok = (setup[4] > 0) & (p_eq > 0) & np.isfinite(t)
             else:                            # distant lights: uniform in-medium length
-                with np.errstate(invalid="ignore"):
-                    Lm = np.where(np.isfinite(mb.starts), mb.ends - mb.starts, 0.0).sum(axis=1)
+                Lm = mb.Lm
                 t, found = self.geom.locate(mb.starts, mb.ends, rng.random(n) * Lm)
                 with np.errstate(divide="ignore"):
                     p_eq = np.where(Lm > 0, 1.0 / Lm, 0.0)
@@ -449,7 +449,7 @@ class _Session:
         self.tracer = _Tracer(scene, settings, caster, geom)
         direct = settings.single_scattering == "direct"
         self.direct = _DirectLights(self.tracer.lights, caster, geom, every_light=direct,
-                                         samples=settings.direct_samples)
+                                    samples=settings.direct_samples)
         self.placer = Placer(scene, self.params, caster, geom, seed=settings.seed, loaded=loaded,
                              single_filter=self.direct.strip if self.direct and not direct
                              else None, pool=self.pool, cache_single=not direct)
