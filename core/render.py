@@ -36,6 +36,9 @@ from .errors import SceneError
 # spheres / ellipsoids (METHOD.md).
 METHODS = ("pt", "cache1", "cache2-iso", "cache2-aniso")
 CACHE_METHODS = METHODS[1:]
+# the cache methods' single scattering: cached (the paper) or next-event
+# estimation along the camera rays (integrators/cached.py)
+SINGLE_SCATTERING = ("cache", "direct")
 
 # Layers every method fills (H, W, 3) besides "Combined" (H, W, 4, alpha 1).
 # A path's contribution goes to the layer of its first vertex after the camera:
@@ -93,9 +96,9 @@ class RenderSettings:
                                  f"got {self.directions}")
             if int(self.record_steps) < 2:
                 raise SceneError("record steps: at least 2 march steps per direction")
-            if self.single_scattering not in ("cache", "direct"):
+            if self.single_scattering not in SINGLE_SCATTERING:
                 raise SceneError(f"single scattering '{self.single_scattering}' is not "
-                                 "supported (choose 'cache' or 'direct')")
+                                 f"supported (choose {' or '.join(map(repr, SINGLE_SCATTERING))})")
             if int(self.direct_samples) < 1:
                 raise SceneError(f"direct samples must be at least 1, got {self.direct_samples}")
             if self.march_stride is not None and not (

@@ -113,7 +113,8 @@ def build_parser():
     c.add_argument("--directions", type=_number(int, 8, what="an integer >= 8"),
                    default=d.directions, metavar="N",
                    help=f"directions traced per cache record (default: {d.directions})")
-    c.add_argument("--single-scattering", choices=("cache", "direct"), default=d.single_scattering,
+    c.add_argument("--single-scattering", choices=core_render.SINGLE_SCATTERING,
+                   default=d.single_scattering,
                    help="cache: the paper's single-scattering cache (default); direct: light "
                         "sampled along each camera ray instead, only multiple scattering cached "
                         "(faster and more accurate on the sample scenes, docs/cache.md §8)")
