@@ -271,6 +271,25 @@ def equiangular_sample(u, setup):
     return t, equiangular_pdf(t, setup)
 
 
+def equiangular_invert(u, setup):
+    """Distances (N,) and their pdf from one uniform u (N,) through the
+    inverse CDF over all the intervals at once (monotone in u, so strata of u
+    are strata of the ray: what stratified samples need; `equiangular_sample`
+    spends one uniform on the interval and one inside it)."""
+    delta, h, th0, w, total = setup
+    cum = np.cumsum(w, axis=1)
+    target = u * total
+    # the first interval whose end reaches the target (`<`: u = 1 ends in the
+    # last non-empty interval, not in an empty one after it)
+    k = np.minimum((cum < target[:, None]).sum(axis=1), w.shape[1] - 1)
+    before = np.take_along_axis(cum - w, k[:, None], 1)[:, 0]
+    wk = np.take_along_axis(w, k[:, None], 1)[:, 0]
+    theta = (np.take_along_axis(th0, k[:, None], 1)[:, 0]
+             + np.clip(target - before, 0.0, wk))
+    t = delta + h * np.tan(theta)
+    return t, equiangular_pdf(t, setup)
+
+
 def equiangular_pdf(t, setup):
     """pdf of distances t (N,) assumed inside the intervals."""
     delta, h, _, _, total = setup
@@ -309,7 +328,18 @@ class PixelStrata:
             self._base = _mix64(np.full(1, int(seed) & 0xFFFFFFFF, np.uint64)
                                 * np.uint64(0x100000001B3) + np.uint64(int(pass_index)))
         self._pixels = None   # distinct pixels and each path's row among them (lazy)
+        self._tables = {}     # dim -> each distinct pixel's permutation (P, m)
         self._ranks = {}      # dim -> rank of every path's sample (N,)
+
+    def resampled(self, sample):
+        """The same paths with other sample indices (0 .. m-1), sharing the
+        permutations: e.g. m = m0 * S strata for S sub-samples per camera
+        sample, sub-sample s of sample j taking index j * S + s."""
+        other = object.__new__(PixelStrata)
+        other.__dict__.update(self.__dict__)
+        other.sample = np.asarray(sample, np.int64)
+        other._ranks = {}
+        return other
 
     def _all_ranks(self, dim):
         """Ranks of all paths for `dim`: a pixel's m hashes are computed once
@@ -328,12 +358,15 @@ class PixelStrata:
             else:
                 self._pixels = np.unique(px, return_inverse=True)
         upix, row = self._pixels
-        with np.errstate(over="ignore"):
-            base = _mix64(self._base + upix.astype(np.uint64) * np.uint64(0xD6E8FEB86659FD93)
-                          + np.full(1, dim, np.uint64) * np.uint64(0xA0761D6478BD642F))
-            h = _mix64(base[:, None] + np.arange(self.m, dtype=np.uint64)[None, :]
-                       * np.uint64(0x9E3779B97F4A7C15))
-        rank = np.argsort(np.argsort(h, axis=1), axis=1)   # inverse of the sorting order
+        rank = self._tables.get(dim)
+        if rank is None:
+            with np.errstate(over="ignore"):
+                base = _mix64(self._base + upix.astype(np.uint64) * np.uint64(0xD6E8FEB86659FD93)
+                              + np.full(1, dim, np.uint64) * np.uint64(0xA0761D6478BD642F))
+                h = _mix64(base[:, None] + np.arange(self.m, dtype=np.uint64)[None, :]
+                           * np.uint64(0x9E3779B97F4A7C15))
+            rank = np.argsort(np.argsort(h, axis=1), axis=1)   # inverse of the sorting order
+            self._tables[dim] = rank
         r = rank.reshape(-1)[row * self.m + self.sample]
         self._ranks[dim] = r
         return r

@@ -7,7 +7,8 @@ import pytest
 
 from volcache.core.lights import LightSet
 from volcache.core.raycast import RayCaster
-from volcache.core.sampling import (dot, equiangular_pdf, equiangular_sample, equiangular_setup,
+from volcache.core.sampling import (dot, equiangular_invert, equiangular_pdf, equiangular_sample,
+                                    equiangular_setup,
                                     uniform_sphere)
 from volcache.core.scene import (AreaLight, Camera, PointLight, Scene, SphereLight, SpotLight,
                                  SunLight)
@@ -333,3 +334,28 @@ def test_equiangular_pdf_normalised_over_intervals():
     px = equiangular_pdf(x, one)
     integral = np.trapz(px[:20001], x[:20001]) + np.trapz(px[20001:], x[20001:])
     assert integral == pytest.approx(1.0, rel=1e-6)
+
+
+def test_equiangular_invert_is_the_inverse_cdf_over_all_intervals():
+    """One uniform through the whole CDF: monotone in u across the gap
+    between two intervals, the pdf the one equiangular_pdf gives, and u the
+    pdf's integral from the first start to t (quadrature)."""
+    o, d = np.zeros((1, 3)), np.array([[1.0, 0, 0]])
+    c = np.array([[2.0, 0.3, 0.0]])
+    starts, ends = np.array([[0.5, 1.8, np.inf]]), np.array([[1.2, 4.0, np.inf]])
+    u = np.linspace(0.0, 1.0, 401)
+    n = len(u)
+    setup = equiangular_setup(np.repeat(o, n, 0), np.repeat(d, n, 0), np.repeat(c, n, 0),
+                              np.repeat(starts, n, 0), np.repeat(ends, n, 0))
+    t, pdf = equiangular_invert(u, setup)
+    assert (np.diff(t) >= 0).all() and t[0] == pytest.approx(0.5) and t[-1] == pytest.approx(4.0)
+    e = 1e-9
+    assert (((t >= 0.5 - e) & (t <= 1.2 + e)) | ((t >= 1.8 - e) & (t <= 4.0 + e))).all()
+    np.testing.assert_allclose(pdf, equiangular_pdf(t, setup))
+    for ui, ti in zip(u[1:-1:40], t[1:-1:40]):
+        parts = [np.linspace(a, min(b, ti), 4001) for a, b in ((0.5, 1.2), (1.8, 4.0)) if ti > a]
+        one = lambda x: equiangular_setup(np.repeat(o, len(x), 0), np.repeat(d, len(x), 0),
+                                          np.repeat(c, len(x), 0), np.repeat(starts, len(x), 0),
+                                          np.repeat(ends, len(x), 0))
+        cdf = sum(np.trapz(equiangular_pdf(x, one(x)), x) for x in parts)
+        assert cdf == pytest.approx(ui, abs=1e-6)

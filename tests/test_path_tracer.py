@@ -239,3 +239,11 @@ def test_first_vertex_strata_are_latin_hypercubes():
     # a batch holding only part of the pixels' samples sees the same strata
     half = idx[::3]
     np.testing.assert_array_equal(st._rank(half, 1), st._rank(idx, 1)[::3])
+    # S sub-samples per sample (the direct lights'): resampled(j * S + s)
+    # over m * S strata gives each of a pixel's m * S strata once
+    S = 4
+    big = PixelStrata(pix, smp * S, m * S, seed=3, pass_index=1)
+    u = np.concatenate([big.resampled(smp * S + s).u1(rng, idx, 1) for s in range(S)])
+    strata = np.sort((u * m * S).astype(int).reshape(S, pixels, m).transpose(1, 0, 2)
+                     .reshape(pixels, m * S), axis=1)
+    np.testing.assert_array_equal(strata, np.tile(np.arange(m * S), (pixels, 1)))

@@ -292,30 +292,40 @@ class _DirectLights:
         est.hess = est.hess - h
         return est
 
-    def add(self, mb, rng, out):
-        """Add the estimate per ray to out (N, 3)."""
+    def add(self, mb, rng, out, m=1, seed=0, pass_i=0):
+        """Add the estimate per ray to out (N, 3). The S samples of the m
+        camera samples of a pixel in pass pass_i are stratified together:
+        m * S strata in the distance along the ray and on the lamp
+        (`PixelStrata`; Latin hypercube, each sample still uniform)."""
+        from ..sampling import PixelStrata
+        S = self.samples
+        base = (PixelStrata(mb.pixel, mb.sample * S, m * S, seed, pass_i ^ 0xD12EC7)
+                if m * S > 1 else None)
         rays = 0
-        for _ in range(self.samples):
-            rays += self._add(mb, rng, out, 1.0 / self.samples)
+        for s in range(S):
+            st = None if base is None else base.resampled(mb.sample * S + s)
+            rays += self._add(mb, rng, out, 1.0 / S, st)
         return rays
 
-    def _add(self, mb, rng, out, scale):
-        from ..sampling import INV_4PI, equiangular_sample, equiangular_setup
+    def _add(self, mb, rng, out, scale, strata=None):
+        from ..sampling import INV_4PI, equiangular_invert, equiangular_setup
         from .path_tracer import _length_upto
         if mb.starts is None:
             return 0
         n = len(mb.o)
+        every = np.arange(n)
         rays = 0
         for i in self.idx:
             light = self.lights.lights[i]
+            u_t = rng.random(n) if strata is None else strata.u1(rng, every, 2 * i)
             if self.lights.equiangular[i]:   # toward the light's centre
                 c = np.broadcast_to(light.c, (n, 3))
                 setup = equiangular_setup(mb.o, mb.d, c, mb.starts, mb.ends)
-                t, p_eq = equiangular_sample(rng.random((n, 2)), setup)
+                t, p_eq = equiangular_invert(u_t, setup)
                 ok = (setup[4] > 0) & (p_eq > 0) & np.isfinite(t)
             else:                            # distant lights: uniform in-medium length
                 Lm = mb.Lm
-                t, found = self.geom.locate(mb.starts, mb.ends, rng.random(n) * Lm)
+                t, found = self.geom.locate(mb.starts, mb.ends, u_t * Lm)
                 with np.errstate(divide="ignore"):
                     p_eq = np.where(Lm > 0, 1.0 / Lm, 0.0)
                 ok = found & (Lm > 0) & np.isfinite(t)
@@ -323,7 +333,10 @@ class _DirectLights:
             if not len(m):
                 continue
             x = mb.o[m] + mb.d[m] * t[m, None]
-            u = np.zeros((len(m), 2)) if light.delta else rng.random((len(m), 2))
+            if light.delta:
+                u = np.zeros((len(m), 2))
+            else:
+                u = rng.random((len(m), 2)) if strata is None else strata.u2(rng, m, 2 * i + 1)
             wi, dist, L, pdf, _, _, _ = self.lights.sample(x, np.zeros_like(x), None, u,
                                                            k=np.full(len(m), i))
             sel = self.lights.select[i]
@@ -558,7 +571,7 @@ class _Session:
                     cov_cnt[:, li - 1] += np.bincount(px, minlength=n_pix)
             if direct:
                 rng_d = np.random.default_rng([seed, pass_i, b_i, 0xDE17A])
-                self.direct_rays += direct.add(mb, rng_d, acc.values[1])
+                self.direct_rays += direct.add(mb, rng_d, acc.values[1], m, seed, pass_i)
             # the rest of each camera path: the path tracer from t_tail on
             tr = np.nonzero(mb.traced)[0]
             if len(tr):
