@@ -205,6 +205,8 @@ def _label(row):
         q += f" stride={row['march_stride']}"
     if row.get("single_scattering") == "direct":
         q += f" direct={row['direct_samples']}"
+    if row.get("cache_bounces") is False:
+        q += " no-cache-bounces"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -342,6 +344,9 @@ def main(argv=None):
                          "estimated directly along the camera rays (RenderSettings)")
     ap.add_argument("--direct-samples", type=int, default=None,
                     help="with --single-scattering direct: light samples per camera ray")
+    ap.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
+                    help="the cache runs path-trace the fog of surfaces' bounce rays "
+                         "(RenderSettings.cache_bounces off)")
     ap.add_argument("--refresh-ref", action="store_true",
                     help="render the Cycles reference anew (e.g. to add the per-layer passes "
                          "to one stored before they were kept)")
@@ -458,6 +463,7 @@ def main(argv=None):
                 extra["single_scattering"] = args.single_scattering
             if args.direct_samples is not None:
                 extra["direct_samples"] = args.direct_samples
+            extra["cache_bounces"] = args.cache_bounces
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -468,6 +474,7 @@ def main(argv=None):
             row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
+                       cache_bounces=s.cache_bounces,
                        directions=args.directions, seconds=sec, placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),

@@ -71,6 +71,7 @@ class RenderSettings:
     max_ratio: float = 10.0            # anisotropic regions: longest / shortest axis cap
     gradient_bound: float | None = None  # cache2: radii <= this x L / |grad L| per axis; None: off
     peak_cap: bool = True              # cache2: gradients capped at their quadratic's peak rise
+    cache_bounces: bool = True         # cache methods: bounce rays' fog looks the multiple cache up
     single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
     direct_samples: int = 4            # "direct": light samples per camera ray and light
     load_records: str | None = None    # a cache file (save_cache) to start from

@@ -460,3 +460,78 @@ def test_threaded_lookups_give_the_same_image(monkeypatch):
     assert one.stats["render_lookups"] > 4 * 64
     for name in ("Combined", "VolumeSingle", "VolumeMultiple", "Coverage"):
         np.testing.assert_array_equal(one.layers[name], two.layers[name], err_msg=name)
+
+
+class _FlatCache:
+    """A stand-in multiple cache: L = kappa everywhere, covered everywhere."""
+
+    def __init__(self, kappa):
+        self.kappa = np.asarray(kappa, float)
+
+    def lookup(self, x):
+        n = len(x)
+        return np.tile(self.kappa, (n, 1)), np.ones(n), np.ones(n, bool)
+
+
+def _trace(scene, cache, n, seed, o=None, d=None):
+    """The tracer of the cache renderer on n camera rays of `scene` (or the
+    given rays), with `cache` as its multiple cache; per-layer sums (3, n, 3)."""
+    from volcache.core.integrators.path_tracer import _geometry, _Tracer
+    caster, geom = _geometry(scene, 1)
+    tr = _Tracer(scene, RenderSettings(), caster, geom)
+    tr.multiple_cache = cache
+    rng = np.random.default_rng(seed)
+    if o is None:
+        o, d, tmax = scene.camera.rays(rng.random(n), rng.random(n))
+    else:
+        tmax = np.full(len(o), np.inf)
+    out = tr.trace(np.asarray(o, float), np.asarray(d, float), np.asarray(tmax, float).copy(),
+                   rng, None).values
+    caster.close()
+    return out, tr.cache_lookups
+
+
+def test_bounce_cache_of_zero_is_the_volume_bounce_limit_of_zero():
+    """cache_bounces with a cache that covers everything and holds 0: every
+    scatter of the tracer's paths ends their scattering, which is what a
+    volume bounce limit of 0 does (Cycles' single scattering): every layer's
+    mean agrees within noise. A tracer that kept scattering after a covered
+    point (double counting what the cache holds) would be brighter."""
+    import dataclasses
+    sc = lamp_box()
+    n = 60_000
+    a, looks = _trace(sc, _FlatCache([0.0, 0.0, 0.0]), n, 1)
+    b, _ = _trace(dataclasses.replace(sc, bounces=dataclasses.replace(sc.bounces, volume=0)),
+                  None, n, 2)
+    full, _ = _trace(sc, None, n, 3)
+    assert looks > n
+    for layer in range(3):
+        ma, mb, mf = (x[layer].mean(axis=0) for x in (a, b, full))
+        sa, sb = (x[layer].std(axis=0) / np.sqrt(n) for x in (a, b))
+        assert (np.abs(ma - mb) < 4 * np.hypot(sa, sb) + 1e-12).all(), (layer, ma, mb)
+    # and the full tracer's multiple scattering is really there to be missed
+    assert full[2].mean() > 1.3 * a[2].mean() + 1e-3
+
+
+def test_bounce_cache_integrates_its_radiance_along_the_segments():
+    """A cache holding kappa everywhere, rays straight through the lamp box's
+    fog (none hits a surface, the lamp off): the multiple layer of each ray
+    is kappa ∫_0^Lm e^(-σ_t s) ds = kappa (1 - e^(-σ_t Lm)) / σ_t, Lm the
+    in-medium length (2 here), for rays starting outside or inside the box."""
+    import dataclasses
+    sc = dataclasses.replace(lamp_box(occluder=False, floor=False), lights=[])
+    n = 40_000
+    kappa = np.array([0.3, 0.5, 0.7])
+    st = float(sc.medium.sigma_t[0])
+    rng = np.random.default_rng(4)
+    for o0, Lm in (((0.0, -3.0, 1.0), 2.0), ((0.0, 0.0, 1.0), 1.0)):
+        o = np.tile(o0, (n, 1)) + np.c_[rng.uniform(-0.5, 0.5, n), np.zeros(n),
+                                         rng.uniform(-0.5, 0.5, n)]
+        d = np.tile([0.0, 1.0, 0.0], (n, 1))
+        out, looks = _trace(sc, _FlatCache(kappa), n, 5, o, d)
+        want = kappa * (1.0 - np.exp(-st * Lm)) / st
+        got = out[2].mean(axis=0)
+        err = out[2].std(axis=0) / np.sqrt(n)
+        assert (np.abs(got - want) < 4 * err + 1e-9).all(), (got, want)
+        assert np.abs(got / want - 1).max() < 0.01
+        assert out[0].max() == 0 and out[1].max() == 0

@@ -205,6 +205,10 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
     assert rc == 0
     assert (calls[-1].method, calls[-1].single_scattering, calls[-1].direct_samples) == \
         ("cache2-aniso", "direct", 9)
+    assert calls[-1].cache_bounces
+    rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
+                   "cache2-aniso", "--no-cache-bounces", "--quiet"])
+    assert rc == 0 and not calls[-1].cache_bounces
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

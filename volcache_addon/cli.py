@@ -122,6 +122,10 @@ def build_parser():
                    default=d.direct_samples, metavar="N",
                    help=f"with --single-scattering direct: light samples per camera ray and "
                         f"light (default: {d.direct_samples})")
+    c.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
+                   help="path-trace the fog that surfaces' bounce rays cross instead of taking "
+                        "its multiple scattering from the cache where the cache covers it "
+                        "(noisier; docs/cache.md §9)")
     c.add_argument("--march-step", type=_number(float, 0, what="a length >= 0"), default=None,
                    metavar="M", help="camera-ray march step in scene units (default: from the "
                                      "scene size and the medium's density)")
@@ -397,7 +401,7 @@ def cmd_render(args):
         cache_kw = dict(eps_single=args.eps_single, eps_multiple=args.eps_multiple,
                         directions=args.directions, march_step=args.march_step,
                         single_scattering=args.single_scattering,
-                        direct_samples=args.direct_samples,
+                        direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
                         radius_min=args.radius_min, radius_max=args.radius_max,
                         load_records=args.load_records)
     settings = core_render.RenderSettings(

@@ -33,8 +33,13 @@ box filter, as the path tracer's) is split at a distance t_tail:
   (records are only placed near the scene; the far fog is path traced);
 - a camera ray that leaves the scene without a hit (no medium beyond the
   cached part) sees the World background, attenuated by T.
-Nothing else is cached: light objects stay invisible to camera rays, as in
-the path tracer.
+The fog the tracer's rays cross after t_tail (surfaces' bounce rays above
+all) takes its multiple scattering from the multiple cache where the cache
+covers it (`cache_bounces`, on; `_Tracer._cached_multiple`): each such
+segment adds ∫ T c L_multiple ds at one free-flight point, and a scatter at
+a covered point keeps only its single scattering (its path's scattering
+ends there), so uncovered fog stays path traced. Light objects stay
+invisible to camera rays, as in the path tracer.
 
 single_scattering="direct" (an option; the paper, and the default, cache
 both): no single-scattering cache; `_DirectLights` estimates the
@@ -530,6 +535,11 @@ class _Session:
         caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind,
                                    pool=self.pool) for k in CACHES}
         tracer, direct = self.tracer, self.direct
+        # the rest of the camera paths (surfaces' bounces) takes the multiple
+        # scattering in the fog from the cache where it covers
+        tracer.multiple_cache = (caches["multiple"] if settings.cache_bounces
+                                 and "multiple" in self.placer.active else None)
+        tracer.cache_lookups = 0
         self.direct_rays = self.uncovered = 0
         self.lookups = {k: 0 for k in CACHES}
         film = Film(W, H)
@@ -615,9 +625,10 @@ class _Session:
             "records": {k: len(records[k]) for k in CACHES},
             "records_loaded": dict(placer.n_loaded),
             "records_new": dict(ps.new_records),
-            "cache_queries": queries + ps.coverage_queries,
+            "cache_queries": queries + ps.coverage_queries + self.tracer.cache_lookups,
             "render_lookups": queries,
             "render_lookups_per_cache": lookups,
+            "bounce_lookups": self.tracer.cache_lookups,
             "placement_coverage_queries": ps.coverage_queries,
             "march_points": self.n_points,
             "placement_sweeps": self.sweeps,

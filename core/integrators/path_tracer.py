@@ -101,7 +101,7 @@ from ..sampling import (INV_4PI, INV_PI, PixelStrata, cosine_hemisphere, div_row
                         uniform_sphere)
 
 # dimensions of the first-vertex strata (PixelStrata)
-D_HERO, D_FREE, D_MNEE, D_SEL, D_LIGHT, D_BSDF, D_EQ_SEL, D_EQ = range(1, 9)
+D_HERO, D_FREE, D_MNEE, D_SEL, D_LIGHT, D_BSDF, D_EQ_SEL, D_EQ, D_CACHE = range(1, 10)
 
 EQ_MIX = 0.5          # share of conditional free flight in the NEE distance mixture
 
@@ -183,6 +183,10 @@ class _Tracer:
         self.shadow_rays = 0
         self.strata = None
         self.depth = 0
+        # the cache renderer's multiple-scattering cache (an object with
+        # lookup(x) -> (L, weight sum, covered)), or None: see _cached_multiple
+        self.multiple_cache = None
+        self.cache_lookups = 0
 
     def fork(self):
         """A copy sharing the scene data, caster and lights, with its own
@@ -265,6 +269,49 @@ class _Tracer:
         if self.medium is not None:
             contrib *= self.geom.transmittance(rows(o, v), rows(wi_m, v), tmax[v])
         acc.add(self._layer(first[mv], nvert[mv]), path[mv], scale_rows(contrib, scale))
+
+    def _cached_multiple(self, rng, acc, path, o, d, starts, ends, Lm, may, scatter, t_sc,
+                         first, eff):
+        """The cache renderer's multiple scattering along the tracer's
+        in-medium segments (the light of surfaces' bounces that scatters in
+        the fog, of which path tracing gives the noisiest part): with c(x)
+        the multiple cache's coverage, each segment of a path in `may` adds
+        ∫ T(s) c(x(s)) L_m(x(s)) ds, one point from free flight in the mean
+        σ_t conditioned on the segment, and a scatter at a covered point ends
+        its path's scattering (terminal: only the emitters its continuation
+        hits, which with the segment's NEE are single scattering, are still
+        counted). Uncovered points stay path traced, so the sum is
+        ∫ T [c L_cache + (1 - c) L_path] ds. Returns `covered` (N,) bool: the
+        scatter points (of `scatter`) the cache covers."""
+        n = len(path)
+        covered = np.zeros(n, bool)
+        k = np.nonzero(may)[0]
+        sig = float(np.mean(self.sigma_t))
+        if len(k):
+            L = Lm[k]
+            u = self._u1(rng, path[k], D_CACHE)
+            norm = -np.expm1(-sig * L)
+            s = -np.log1p(-u * norm) / sig
+            q = sig * np.exp(-sig * s) / norm
+            t, found = self.geom.locate(rows(starts, k), rows(ends, k), s)
+            g = np.nonzero(found & (q > 0) & np.isfinite(t))[0]
+            if len(g):
+                kg = k[g]
+                x = rows(o, kg) + scale_rows(rows(d, kg), t[g])
+                Lc, _, ok = self.multiple_cache.lookup(x)
+                self.cache_lookups += len(x)
+                w = np.exp(-self.sigma_t[None, :] * s[g, None]) / q[g, None]
+                val = eff(kg) * w * Lc * ok[:, None]
+                j = np.nonzero(max3(val) > 0)[0]
+                if len(j):
+                    acc.add(np.where(first[kg[j]] == 0, 0, 2), path[kg[j]], rows(val, j))
+        sc = np.nonzero(scatter & may)[0]
+        if len(sc):
+            x = rows(o, sc) + scale_rows(rows(d, sc), t_sc[sc])
+            _, _, ok = self.multiple_cache.lookup(x)
+            self.cache_lookups += len(x)
+            covered[sc] = ok
+        return covered
 
     def _cond_pdf(self, c, s, L):
         """pdf of the NEE distance sampler in channel c: free flight
@@ -505,6 +552,11 @@ class _Tracer:
                     args = tuple(_sub(x, e) for x in (path, o, d, starts, ends, Lm, beta, ratio))
                     self._medium_nee(rng, acc, *args, _sub(hero, e), _sub(first, e),
                                      _sub(nvert, e))
+                if self.multiple_cache is not None:
+                    # a scatter whose continuation would not be terminal anyway
+                    may = live & (bounce < self.max_total) & (volume < self.max_volume)
+                    covered_sc = self._cached_multiple(rng, acc, path, o, d, starts, ends, Lm,
+                                                       may, scatter, t_sc, first, eff)
                 # at a scatter point, the NEE sampler's pdf over the free-flight
                 # pdf (before the event is booked): MIS weight of phase hits
                 k_sc = np.nonzero(scatter)[0]
@@ -638,6 +690,11 @@ class _Tracer:
                 bounce[midx] += 1
                 volume[midx] += 1
                 terminal[midx] = (bounce[midx] > self.max_total) | (volume[midx] > self.max_volume)
+                if self.multiple_cache is not None:
+                    # the cache holds what this scatter's path would bring
+                    # besides the light straight from emitters (its NEE, done
+                    # for the segment, and the emitters its continuation hits)
+                    terminal[midx] |= covered_sc[midx]
                 set_rows(o, midx, p_m)
                 set_rows(d, midx, wi)
                 tmax[midx] = np.inf
