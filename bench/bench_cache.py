@@ -275,10 +275,14 @@ def figures(name, rows, records):
         return
     FIGURES.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 4.2))
+    def series(r):   # the direct single scattering is a method of its own here
+        return r["method"] + (" direct" if r.get("single_scattering") == "direct" else "")
+
     for method, style in (("cycles", "k--o"), ("pt", "k:s"), ("cache1", "C0-^"),
-                          ("cache2-iso", "C1-v"), ("cache2-aniso", "C3-D")):
+                          ("cache2-iso", "C1-v"), ("cache2-aniso", "C3-D"),
+                          ("cache2-aniso direct", "C2-*")):
         pts = sorted((r["seconds"], r["errors"]["Combined"][3]) for r in rows
-                     if r["method"] == method)
+                     if series(r) == method)
         if pts:
             ax.loglog(*zip(*pts), style, label=method)
     ax.set_xlabel("seconds (wall clock)")
