@@ -127,6 +127,10 @@ def test_settings_map_to_the_core(registered):
     s = to_render_settings(p)
     assert (s.single_scattering, s.direct_samples) == ("direct", 12)
     p.single_scattering = "CACHE"
+    assert s.cache_bounces
+    p.cache_bounces = False
+    assert not to_render_settings(p).cache_bounces
+    p.cache_bounces = True
     p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:

@@ -123,6 +123,12 @@ def _annotations():
             name="Direct Samples", default=4, min=1, max=1024, soft_max=64,
             description="With Direct single scattering: lamp samples per camera ray and "
                         "lamp. More give smoother light shafts at a cost per sample"),
+        "cache_bounces": BoolProperty(
+            name="Cache Bounce Fog", default=True,
+            description="Take the light that scatters in the fog along surfaces' bounce "
+                        "rays from the multiple-scattering cache where it covers, instead "
+                        "of tracing it: much less noise on surfaces seen through fog, at "
+                        "the cache's own small error"),
         "march_step": FloatProperty(
             name="March Step", default=0.1, min=1e-4, max=100.0, soft_min=0.005,
             soft_max=2.0, subtype='DISTANCE', unit='LENGTH', precision=3,
@@ -190,6 +196,7 @@ CACHE_FIELDS = {
     "eps_multiple": "eps_multiple",
     "directions": "directions",
     "direct_samples": "direct_samples",
+    "cache_bounces": "cache_bounces",
     "march_step": "march_step",
     "radius_min": "radius_min",
     "radius_max": "radius_max",

@@ -121,6 +121,7 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         sub = col.column()
         sub.active = props.single_scattering == "DIRECT"
         sub.prop(props, "direct_samples")
+        col.prop(props, "cache_bounces")
         col = layout.column(align=True)
         col.prop(props, "march_step")
         col = layout.column(align=True)
