@@ -472,6 +472,9 @@ class _FlatCache:
         n = len(x)
         return np.tile(self.kappa, (n, 1)), np.ones(n), np.ones(n, bool)
 
+    def coverage(self, x):
+        return np.ones(len(x))
+
 
 def _trace(scene, cache, n, seed, o=None, d=None):
     """The tracer of the cache renderer on n camera rays of `scene` (or the

@@ -183,8 +183,9 @@ class _Tracer:
         self.shadow_rays = 0
         self.strata = None
         self.depth = 0
-        # the cache renderer's multiple-scattering cache (an object with
-        # lookup(x) -> (L, weight sum, covered)), or None: see _cached_multiple
+        # the cache renderer's multiple-scattering cache (a RadianceCache:
+        # lookup(x) -> (L, weight sum, covered), coverage(x) -> weight sum),
+        # or None: see _cached_multiple
         self.multiple_cache = None
         self.cache_lookups = 0
 
@@ -308,9 +309,8 @@ class _Tracer:
         sc = np.nonzero(scatter & may)[0]
         if len(sc):
             x = rows(o, sc) + scale_rows(rows(d, sc), t_sc[sc])
-            _, _, ok = self.multiple_cache.lookup(x)
+            covered[sc] = self.multiple_cache.coverage(x) > 0   # weights only, no values
             self.cache_lookups += len(x)
-            covered[sc] = ok
         return covered
 
     def _cond_pdf(self, c, s, L):
