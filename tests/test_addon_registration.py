@@ -131,6 +131,10 @@ def test_settings_map_to_the_core(registered):
     p.cache_bounces = False
     assert not to_render_settings(p).cache_bounces
     p.cache_bounces = True
+    assert s.march_stride == 1
+    p.march_stride = 4
+    assert to_render_settings(p).march_stride == 4
+    p.march_stride = 1
     p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:

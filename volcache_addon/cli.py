@@ -126,6 +126,12 @@ def build_parser():
                    help="path-trace the fog that surfaces' bounce rays cross instead of taking "
                         "its multiple scattering from the cache where the cache covers it "
                         "(noisier; docs/cache.md §9)")
+    c.add_argument("--march-stride", type=_number(int, 1, what="an integer >= 1"), default=None,
+                   metavar="K",
+                   help="each camera sample looks the caches up at every K-th march step only "
+                        "(weight K; a pixel's samples take the steps in turn): fewer lookups "
+                        "per sample, so more samples per pixel in the same time (default: 1; "
+                        "docs/cache.md §4)")
     c.add_argument("--march-step", type=_number(float, 0, what="a length >= 0"), default=None,
                    metavar="M", help="camera-ray march step in scene units (default: from the "
                                      "scene size and the medium's density)")
@@ -400,6 +406,7 @@ def cmd_render(args):
     if cache_method:
         cache_kw = dict(eps_single=args.eps_single, eps_multiple=args.eps_multiple,
                         directions=args.directions, march_step=args.march_step,
+                        march_stride=args.march_stride,
                         single_scattering=args.single_scattering,
                         direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
                         radius_min=args.radius_min, radius_max=args.radius_max,

@@ -124,6 +124,7 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         col.prop(props, "cache_bounces")
         col = layout.column(align=True)
         col.prop(props, "march_step")
+        col.prop(props, "march_stride")
         col = layout.column(align=True)
         col.prop(props, "radius_min")
         col.prop(props, "radius_max")
