@@ -260,7 +260,8 @@ class _DirectLights:
     (not cached): one equiangular distance sample per ray and light (Kulla &
     Fajardo 2012; `samples` of them with every_light) on the ray's in-medium
     intervals of [0, t_tail], a shadow ray, the medium's transmittance both
-    ways. Their in-scattering is singular at the light (1/d²) and cut by the
+    ways. A pixel's samples are stratified together in the distance and on
+    the lamp (`add`). Their in-scattering is singular at the light (1/d²) and cut by the
     spot cone's edge: no finite set of records with first-order
     extrapolation represents it, while this estimator has bounded variance.
     The records' single cache holds the other lights (`strip` removes the

@@ -71,6 +71,10 @@ tests/test_parity_lights.py):
   the camera is a surface (or the camera ray found emission directly), to
   "VolumeSingle" if that vertex is a medium scatter and the light comes
   straight from an emitter to it, else to "VolumeMultiple".
+- Used by the cache renderer for the rest of its camera paths, the tracer
+  may hold that renderer's multiple-scattering cache (`multiple_cache`): its
+  in-medium segments then take their multiple scattering from the cache
+  where it covers (`_cached_multiple`). The path tracer itself never sets it.
 - Randomness: np.random.Generator seeded with (seed, pass, batch), batches
   splatted in order, so a render is reproducible bit for bit for a given seed
   whatever the thread count.
