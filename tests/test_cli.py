@@ -233,12 +233,15 @@ def test_ctrl_c_cancels_and_writes_nothing(tmp_path, scene_file, monkeypatch, ca
             time.sleep(0.01)
         raise AssertionError("the CLI never asked the core to cancel")
     monkeypatch.setattr(core_render, "render", render)
+    # the handler the CLI must give back: Python's default, or SIG_IGN when
+    # the test run was started in the background (nohup, `&`)
+    before = signal.getsignal(signal.SIGINT)
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "x.exr"),
                    "--stats-json", str(tmp_path / "x.json")])
     assert rc == 130
     assert "cancelled; nothing was written" in capsys.readouterr().err
     assert files(tmp_path) == ["tiny.npz"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_failed_write_leaves_files_as_they_were(tmp_path, scene_file, monkeypatch, capsys):
