@@ -207,6 +207,8 @@ def _label(row):
         q += f" direct={row['direct_samples']}"
     if row.get("cache_bounces") is False:
         q += " no-cache-bounces"
+    if (row.get("surface_paths") or 1) > 1:
+        q += f" surface-paths={row['surface_paths']}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -351,6 +353,9 @@ def main(argv=None):
     ap.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
                     help="the cache runs path-trace the fog of surfaces' bounce rays "
                          "(RenderSettings.cache_bounces off)")
+    ap.add_argument("--surface-paths", type=int, default=1,
+                    help="the cache runs' tracer paths per camera sample that reaches a "
+                         "surface (RenderSettings.surface_paths)")
     ap.add_argument("--refresh-ref", action="store_true",
                     help="render the Cycles reference anew (e.g. to add the per-layer passes "
                          "to one stored before they were kept)")
@@ -468,6 +473,7 @@ def main(argv=None):
             if args.direct_samples is not None:
                 extra["direct_samples"] = args.direct_samples
             extra["cache_bounces"] = args.cache_bounces
+            extra["surface_paths"] = args.surface_paths
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -478,7 +484,7 @@ def main(argv=None):
             row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
-                       cache_bounces=s.cache_bounces,
+                       cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
                        directions=args.directions, seconds=sec, placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),

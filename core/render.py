@@ -72,6 +72,7 @@ class RenderSettings:
     gradient_bound: float | None = None  # cache2: radii <= this x L / |grad L| per axis; None: off
     peak_cap: bool = True              # cache2: gradients capped at their quadratic's peak rise
     cache_bounces: bool = True         # cache methods: bounce rays' fog looks the multiple cache up
+    surface_paths: int = 1             # cache methods: tracer paths per camera sample that hits a surface
     single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
     direct_samples: int = 4            # "direct": light samples per camera ray and light
     load_records: str | None = None    # a cache file (save_cache) to start from
@@ -102,6 +103,10 @@ class RenderSettings:
                                  f"supported (choose {' or '.join(map(repr, SINGLE_SCATTERING))})")
             if int(self.direct_samples) < 1:
                 raise SceneError(f"direct samples must be at least 1, got {self.direct_samples}")
+            if not (float(self.surface_paths) == int(self.surface_paths)
+                    and int(self.surface_paths) >= 1):
+                raise SceneError(f"surface paths must be a whole number >= 1, got "
+                                 f"{self.surface_paths}")
             if self.march_stride is not None and not (
                     float(self.march_stride) == int(self.march_stride) and self.march_stride >= 0):
                 raise SceneError(f"march stride must be a whole number >= 1 (0 = 1), got "

@@ -135,6 +135,9 @@ def test_settings_map_to_the_core(registered):
     p.march_stride = 4
     assert to_render_settings(p).march_stride == 4
     p.march_stride = 1
+    p.surface_paths = 3
+    assert to_render_settings(p).surface_paths == 3
+    p.surface_paths = 1
     p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:

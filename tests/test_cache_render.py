@@ -538,3 +538,27 @@ def test_bounce_cache_integrates_its_radiance_along_the_segments():
         assert (np.abs(got - want) < 4 * err + 1e-9).all(), (got, want)
         assert np.abs(got / want - 1).max() < 0.01
         assert out[0].max() == 0 and out[1].max() == 0
+
+
+def test_surface_paths_average_more_tracer_paths_to_the_same_answer():
+    """surface_paths = 3: three tracer paths from each camera sample that
+    reaches a surface, averaged (their first vertices stratified together). The Surface layer still matches the path
+    tracer's within noise, the tracer traces about 3x the rays of one path
+    per sample, and a bad count is refused with the setting's name."""
+    sc = lamp_box()
+    # the bounce cache off: the Surface layer is then the tracer's alone (with
+    # it, the crude 32-direction cache's own error would be on trial too)
+    kw = dict(spp=4, march_step=0.4, single_scattering="direct", direct_samples=2,
+              cache_bounces=False)
+    one = [render(sc, fast(seed=s, **kw)) for s in (1, 2)]
+    three = [render(sc, fast(seed=s, surface_paths=3, **kw)) for s in (1, 2)]
+    pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
+    assert all(r.stats["surface_paths"] == 3 for r in three)
+    ratio = three[0].stats["extension_rays"] / one[0].stats["extension_rays"]
+    assert 2.5 < ratio < 3.5, ratio
+    c = np.array([r.layers["Surface"][..., :3].mean() for r in three])
+    p = np.array([r.layers["Surface"][..., :3].mean() for r in pt])
+    noise = np.hypot(*np.abs(np.diff([c, p], axis=1)).ravel()) + 0.01 * p.mean()
+    assert abs(c.mean() - p.mean()) < 3 * noise and abs(c.mean() / p.mean() - 1) < 0.05, (c, p)
+    with pytest.raises(SceneError, match="surface paths"):
+        render(sc, fast(surface_paths=0))

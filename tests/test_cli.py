@@ -122,6 +122,8 @@ BAD = [
      "argument --direct-samples: '0' is out of range (an integer >= 1)"),
     (["render", "SCENE", "-o", "out.exr", "--march-stride", "0"],
      "argument --march-stride: '0' is out of range (an integer >= 1)"),
+    (["render", "SCENE", "-o", "out.exr", "--surface-paths", "0"],
+     "argument --surface-paths: '0' is out of range (an integer >= 1)"),
     (["render", "SCENE", "-o", "nowhere/out.exr"], "the folder '{tmp}/nowhere' does not exist"),
     (["render", "SCENE", "-o", "afile/out.exr"], "the folder '{tmp}/afile' does not exist"),
     (["render", "SCENE", "-o", "out.exr", "--stats-json", "nowhere/s.json"], "stats JSON"),
@@ -210,8 +212,10 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
     assert calls[-1].cache_bounces
     assert calls[-1].march_stride is None
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
-                   "cache2-aniso", "--no-cache-bounces", "--march-stride", "4", "--quiet"])
+                   "cache2-aniso", "--no-cache-bounces", "--march-stride", "4",
+                   "--surface-paths", "2", "--quiet"])
     assert rc == 0 and not calls[-1].cache_bounces and calls[-1].march_stride == 4
+    assert calls[-1].surface_paths == 2
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

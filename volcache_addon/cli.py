@@ -126,6 +126,11 @@ def build_parser():
                    help="path-trace the fog that surfaces' bounce rays cross instead of taking "
                         "its multiple scattering from the cache where the cache covers it "
                         "(noisier; docs/cache.md §9)")
+    c.add_argument("--surface-paths", type=_number(int, 1, what="an integer >= 1"), default=1,
+                   metavar="K",
+                   help="cache methods: paths traced from each camera sample that reaches a "
+                        "surface, averaged (default: 1; 2-4 give the surfaces more samples than "
+                        "the fog's march, docs/cache.md §10)")
     c.add_argument("--march-stride", type=_number(int, 1, what="an integer >= 1"), default=None,
                    metavar="K",
                    help="each camera sample looks the caches up at every K-th march step only "
@@ -406,7 +411,7 @@ def cmd_render(args):
     if cache_method:
         cache_kw = dict(eps_single=args.eps_single, eps_multiple=args.eps_multiple,
                         directions=args.directions, march_step=args.march_step,
-                        march_stride=args.march_stride,
+                        march_stride=args.march_stride, surface_paths=args.surface_paths,
                         single_scattering=args.single_scattering,
                         direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
                         radius_min=args.radius_min, radius_max=args.radius_max,

@@ -135,6 +135,12 @@ def _annotations():
             description="Distance between the points where rays look up the cache "
                         "inside the fog. Smaller steps resolve finer light shafts "
                         "and take longer"),
+        "surface_paths": IntProperty(
+            name="Surface Paths", default=1, min=1, max=64, soft_max=8,
+            description="Paths traced from each camera sample that reaches a surface, "
+                        "averaged. Surfaces then get more samples than the fog in front "
+                        "of them, which the cache makes cheap: 2 to 4 render the sample "
+                        "scenes cleanest for the time"),
         "march_stride": IntProperty(
             name="March Stride", default=1, min=1, max=64, soft_max=16,
             description="Each camera sample looks the cache up at every n-th march step "
@@ -206,6 +212,7 @@ CACHE_FIELDS = {
     "cache_bounces": "cache_bounces",
     "march_step": "march_step",
     "march_stride": "march_stride",
+    "surface_paths": "surface_paths",
     "radius_min": "radius_min",
     "radius_max": "radius_max",
 }

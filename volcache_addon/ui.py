@@ -122,6 +122,7 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         sub.active = props.single_scattering == "DIRECT"
         sub.prop(props, "direct_samples")
         col.prop(props, "cache_bounces")
+        col.prop(props, "surface_paths")
         col = layout.column(align=True)
         col.prop(props, "march_step")
         col.prop(props, "march_stride")

@@ -38,8 +38,12 @@ all) takes its multiple scattering from the multiple cache where the cache
 covers it (`cache_bounces`, on; `_Tracer._cached_multiple`): each such
 segment adds ∫ T c L_multiple ds at one free-flight point, and a scatter at
 a covered point keeps only its single scattering (its path's scattering
-ends there), so uncovered fog stays path traced. Light objects stay
-invisible to camera rays, as in the path tracer.
+ends there), so uncovered fog stays path traced. With `surface_paths` K > 1
+the tracer runs K paths from each camera ray's t_tail (their first vertices
+stratified together over the pixel's m K) and averages them: the surfaces
+get K times the samples of the march, whose lookups and lamp samples cost
+more per sample. Light objects stay invisible to camera rays, as in the
+path tracer.
 
 single_scattering="direct" (an option; the paper, and the default, cache
 both): no single-scattering cache; `_DirectLights` estimates the
@@ -587,12 +591,19 @@ class _Session:
             tr = np.nonzero(mb.traced)[0]
             if len(tr):
                 rng = np.random.default_rng([seed, pass_i, b_i, 0x7AC3])
-                tracer.strata = (PixelStrata(mb.pixel[tr], mb.sample[tr], m, settings.seed, pass_i)
-                                 if m > 1 else None)
-                o2 = mb.o[tr] + mb.d[tr] * mb.t_tail[tr, None]
-                tmax2 = np.maximum(mb.tmax[tr] - mb.t_tail[tr], 0.0)
-                sub = tracer.trace(o2, mb.d[tr].copy(), tmax2, rng, cancel)
-                acc.values[:, tr] += sub.values * mb.T_tail[tr][None]
+                # K paths per camera sample (their first vertices stratified
+                # together over the pixel's m K), averaged
+                K = max(1, int(settings.surface_paths))
+                rep = np.repeat(tr, K)
+                j = np.tile(np.arange(K), len(tr))
+                tracer.strata = (PixelStrata(mb.pixel[rep], mb.sample[rep] * K + j, m * K,
+                                             settings.seed, pass_i) if m * K > 1 else None)
+                o2 = mb.o[rep] + mb.d[rep] * mb.t_tail[rep, None]
+                tmax2 = np.maximum(mb.tmax[rep] - mb.t_tail[rep], 0.0)
+                sub = tracer.trace(o2, mb.d[rep].copy(), tmax2, rng, cancel).values
+                if K > 1:
+                    sub = sub.reshape(sub.shape[0], len(tr), K, 3).mean(axis=2)
+                acc.values[:, tr] += sub * mb.T_tail[tr][None]
             if bg is not None:
                 e = np.nonzero(mb.escaped)[0]
                 if len(e):
@@ -638,6 +649,7 @@ class _Session:
             "march_stride": self.stride,
             "single_scattering": settings.single_scattering,
             "direct_samples": int(settings.direct_samples),
+            "surface_paths": int(settings.surface_paths),
             "eps_user": params.eps_user,
             "eps": params.eps,
             "radius_min": params.r_min,
