@@ -551,7 +551,10 @@ def test_surface_paths_average_more_tracer_paths_to_the_same_answer():
     kw = dict(spp=4, march_step=0.4, single_scattering="direct", direct_samples=2,
               cache_bounces=False)
     one = [render(sc, fast(seed=s, **kw)) for s in (1, 2)]
-    three = [render(sc, fast(seed=s, surface_paths=3, **kw)) for s in (1, 2)]
+    # the second seed with small batches: K paths per sample are traced in
+    # chunks of at most a batch (memory as with K = 1)
+    three = [render(sc, fast(seed=s, surface_paths=3, batch_pixels=b, **kw))
+             for s, b in ((1, 1 << 16), (2, 64))]
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert all(r.stats["surface_paths"] == 3 for r in three)
     ratio = three[0].stats["extension_rays"] / one[0].stats["extension_rays"]

@@ -594,16 +594,20 @@ class _Session:
                 # K paths per camera sample (their first vertices stratified
                 # together over the pixel's m K), averaged
                 K = max(1, int(settings.surface_paths))
-                rep = np.repeat(tr, K)
-                j = np.tile(np.arange(K), len(tr))
-                tracer.strata = (PixelStrata(mb.pixel[rep], mb.sample[rep] * K + j, m * K,
-                                             settings.seed, pass_i) if m * K > 1 else None)
-                o2 = mb.o[rep] + mb.d[rep] * mb.t_tail[rep, None]
-                tmax2 = np.maximum(mb.tmax[rep] - mb.t_tail[rep], 0.0)
-                sub = tracer.trace(o2, mb.d[rep].copy(), tmax2, rng, cancel).values
-                if K > 1:
-                    sub = sub.reshape(sub.shape[0], len(tr), K, 3).mean(axis=2)
-                acc.values[:, tr] += sub * mb.T_tail[tr][None]
+                # at most a batch of paths per trace: memory stays that of K = 1
+                step = max(1, int(settings.batch_pixels) // K)
+                for c0 in range(0, len(tr), step):
+                    tc = tr[c0:c0 + step]
+                    rep = np.repeat(tc, K)
+                    j = np.tile(np.arange(K), len(tc))
+                    tracer.strata = (PixelStrata(mb.pixel[rep], mb.sample[rep] * K + j, m * K,
+                                                 settings.seed, pass_i) if m * K > 1 else None)
+                    o2 = mb.o[rep] + mb.d[rep] * mb.t_tail[rep, None]
+                    tmax2 = np.maximum(mb.tmax[rep] - mb.t_tail[rep], 0.0)
+                    sub = tracer.trace(o2, mb.d[rep].copy(), tmax2, rng, cancel).values
+                    if K > 1:
+                        sub = sub.reshape(sub.shape[0], len(tc), K, 3).mean(axis=2)
+                    acc.values[:, tc] += sub * mb.T_tail[tc][None]
             if bg is not None:
                 e = np.nonzero(mb.escaped)[0]
                 if len(e):
