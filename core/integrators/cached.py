@@ -265,9 +265,10 @@ class _DirectLights:
     Fajardo 2012; `samples` of them with every_light) on the ray's in-medium
     intervals of [0, t_tail], a shadow ray, the medium's transmittance both
     ways. A pixel's samples are stratified together in the distance and on
-    the lamp (`add`). Their in-scattering is singular at the light (1/d²) and cut by the
-    spot cone's edge: no finite set of records with first-order
-    extrapolation represents it, while this estimator has bounded variance.
+    the lamp (`add`). Their in-scattering is singular at the light (1/d²)
+    and cut by the spot cone's edge: no finite set of records with
+    first-order extrapolation represents it, while this estimator has
+    bounded variance.
     The records' single cache holds the other lights (`strip` removes the
     estimator's closed-form point/spot terms from them)."""
 
@@ -579,7 +580,7 @@ class _Session:
                     for c in range(3):
                         acc.values[li, :, c] += np.bincount(ray, weights=val[:, c], minlength=N)
                     px = mb.pixel[ray]
-                    bad = (~ok).astype(float) if k in self.placer.active else np.zeros(len(ok))
+                    bad = (~ok).astype(float)
                     self.uncovered += int(bad.sum())
                     cov_sum[:, li - 1] += np.bincount(px, weights=ws, minlength=n_pix)
                     cov_sum[:, 2] += np.bincount(px, weights=bad, minlength=n_pix)
