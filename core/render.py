@@ -47,6 +47,11 @@ SINGLE_SCATTERING = ("cache", "direct")
 LAYERS = ("Surface", "VolumeSingle", "VolumeMultiple")
 
 
+def _whole(v, lo):
+    """v is a whole number (int or integral float) of at least lo."""
+    return float(v) == int(v) and v >= lo
+
+
 @dataclass
 class RenderSettings:
     method: str = "pt"
@@ -103,12 +108,10 @@ class RenderSettings:
                                  f"supported (choose {' or '.join(map(repr, SINGLE_SCATTERING))})")
             if int(self.direct_samples) < 1:
                 raise SceneError(f"direct samples must be at least 1, got {self.direct_samples}")
-            if not (float(self.surface_paths) == int(self.surface_paths)
-                    and int(self.surface_paths) >= 1):
+            if not _whole(self.surface_paths, 1):
                 raise SceneError(f"surface paths must be a whole number >= 1, got "
                                  f"{self.surface_paths}")
-            if self.march_stride is not None and not (
-                    float(self.march_stride) == int(self.march_stride) and self.march_stride >= 0):
+            if self.march_stride is not None and not _whole(self.march_stride, 0):
                 raise SceneError(f"march stride must be a whole number >= 1 (0 = 1), got "
                                  f"{self.march_stride}")
             for name in ("march_step", "radius_min", "radius_max"):
