@@ -77,7 +77,7 @@ class RenderSettings:
     gradient_bound: float | None = None  # cache2: radii <= this x L / |grad L| per axis; None: off
     peak_cap: bool = True              # cache2: gradients capped at their quadratic's peak rise
     cache_bounces: bool = True         # cache methods: bounce rays' fog looks the multiple cache up
-    surface_paths: int = 1             # cache methods: tracer paths per camera sample that hits a surface
+    surface_paths: int = 1             # cache methods: tails per camera sample (K > 1: own camera rays)
     single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
     direct_samples: int = 4            # "direct": light samples per camera ray and light
     load_records: str | None = None    # a cache file (save_cache) to start from

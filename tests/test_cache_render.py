@@ -449,17 +449,24 @@ def test_shrunk_regions_are_the_regions_before_shrinking():
     np.testing.assert_array_equal(sh.inside(x), want)
 
 
-def test_threaded_lookups_give_the_same_image(monkeypatch):
-    """The render's cache lookups split the points among threads; the image
-    must not depend on it (each point's sum runs in the same order)."""
+def test_batches_on_threads_give_the_same_image(monkeypatch):
+    """The render's batches run on the session's threads, and placement's
+    lookups split their points among them; the image and the counts must
+    not depend on it (batches are splatted in plan order, each point's sum
+    runs in the same order)."""
     from volcache.core import interpolation
     monkeypatch.setattr(interpolation, "SPLIT", 64)
     sc = lamp_box()
-    one = render(sc, fast(threads=1))
-    two = render(sc, fast(threads=2))
+    kw = dict(batch_pixels=16, surface_paths=2)
+    one = render(sc, fast(threads=1, **kw))
+    two = render(sc, fast(threads=2, **kw))
     assert one.stats["render_lookups"] > 4 * 64
+    assert one.stats["width"] * one.stats["height"] * 2 > 4 * 16   # several batches
     for name in ("Combined", "VolumeSingle", "VolumeMultiple", "Coverage"):
         np.testing.assert_array_equal(one.layers[name], two.layers[name], err_msg=name)
+    for k in ("render_lookups", "bounce_lookups", "extension_rays", "shadow_rays",
+              "uncovered_lookups", "point_light_direct_rays"):
+        assert one.stats[k] == two.stats[k], k
 
 
 class _FlatCache:
@@ -540,28 +547,55 @@ def test_bounce_cache_integrates_its_radiance_along_the_segments():
         assert out[0].max() == 0 and out[1].max() == 0
 
 
+def test_surface_paths_take_pixel_positions_of_their_own():
+    """The K tails of a camera sample start from camera rays of their own,
+    stratified with the pixel's other tails over its m K strata: a pixel
+    whose left half sees an emitter (the middle one of three columns) gets
+    exactly half its radiance from 1 sample x 4 tails or 2 x 2, while a
+    tail that reused its march's ray would give 0 or all of it."""
+    w, h, le = 3, 1, 2.0
+    quad = np.array([[[0, 0, -9], [9, 0, -9], [9, 0, 9]], [[0, 0, -9], [9, 0, 9], [0, 0, 9]]],
+                    float)
+    sc = Scene(camera=Camera.look_at((0, -4, 0), (0, 0, 0), fov_deg=40, aspect=w / h),
+               width=w, height=h, surface_vertices=quad, surface_material=np.zeros(2, int),
+               material_albedo=[[0, 0, 0]], material_emission=[[le, le, le]],
+               boundary_vertices=box_triangles((-1, -1, -1), (1, 1, 1)),
+               medium=Medium([0.0] * 3, [0.0] * 3), lights=[], name="half_lit")
+    for spp, K in ((1, 4), (2, 2)):
+        for seed in range(3):
+            mid = render(sc, fast(spp=spp, surface_paths=K, seed=seed)).layers["Surface"][0, 1, :3]
+            np.testing.assert_allclose(mid, le / 2, rtol=1e-6, err_msg=f"{spp} spp x {K} tails")
+    ones = {float(render(sc, fast(spp=1, seed=s)).layers["Surface"][0, 1, 0]) for s in range(8)}
+    assert ones == {0.0, le}, ones   # K = 1: the march's own ray, lit or not
+
+
 def test_surface_paths_average_more_tracer_paths_to_the_same_answer():
-    """surface_paths = 3: three tracer paths from each camera sample that
-    reaches a surface, averaged (their first vertices stratified together). The Surface layer still matches the path
-    tracer's within noise, the tracer traces about 3x the rays of one path
-    per sample, and a bad count is refused with the setting's name."""
+    """surface_paths = 3: three tails per camera sample, each from a camera
+    ray of its own, stratified together over the pixel, averaged. The
+    Surface layer still matches the path tracer's within noise, the tracer
+    traces about 3x the rays of one path per sample, and a bad count is
+    refused with the setting's name."""
     sc = lamp_box()
     # the bounce cache off: the Surface layer is then the tracer's alone (with
     # it, the crude 32-direction cache's own error would be on trial too)
     kw = dict(spp=4, march_step=0.4, single_scattering="direct", direct_samples=2,
               cache_bounces=False)
-    one = [render(sc, fast(seed=s, **kw)) for s in (1, 2)]
-    # the second seed with small batches: K paths per sample are traced in
-    # chunks of at most a batch (memory as with K = 1)
-    three = [render(sc, fast(seed=s, surface_paths=3, batch_pixels=b, **kw))
-             for s, b in ((1, 1 << 16), (2, 64))]
+    one = render(sc, fast(seed=1, **kw))
+    # every other seed with small batches: the K tails of a batch are traced
+    # in chunks of at most a batch (memory as with K = 1)
+    three = [render(sc, fast(seed=s, surface_paths=3, batch_pixels=(1 << 16, 64)[s % 2], **kw))
+             for s in range(1, 7)]
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert all(r.stats["surface_paths"] == 3 for r in three)
-    ratio = three[0].stats["extension_rays"] / one[0].stats["extension_rays"]
+    ratio = three[0].stats["extension_rays"] / one.stats["extension_rays"]
     assert 2.5 < ratio < 3.5, ratio
+    n_px = one.stats["width"] * one.stats["height"]
+    assert three[0].stats["tail_camera_rays"] == 3 * 4 * n_px
+    assert one.stats["tail_camera_rays"] == 0   # K = 1: the march's own camera rays
     c = np.array([r.layers["Surface"][..., :3].mean() for r in three])
     p = np.array([r.layers["Surface"][..., :3].mean() for r in pt])
-    noise = np.hypot(*np.abs(np.diff([c, p], axis=1)).ravel()) + 0.01 * p.mean()
-    assert abs(c.mean() - p.mean()) < 3 * noise and abs(c.mean() / p.mean() - 1) < 0.05, (c, p)
+    # the seeds' scatter (a few fireflies) sets the tolerance: 4 sigma of the difference
+    noise = np.hypot(c.std(ddof=1) / np.sqrt(len(c)), abs(p[0] - p[1]) / 2)
+    assert abs(c.mean() - p.mean()) < 4 * noise + 0.01 * p.mean(), (c, p)
     with pytest.raises(SceneError, match="surface paths"):
         render(sc, fast(surface_paths=0))

@@ -174,8 +174,8 @@ def test_layers_sum_to_combined():
 
 def test_deterministic_for_a_seed_and_any_thread_count():
     sc = room_scene()
-    a = render(sc, RenderSettings(spp=4, seed=7, threads=1)).combined
-    b = render(sc, RenderSettings(spp=4, seed=7, threads=2, batch_pixels=1 << 16)).combined
+    a = render(sc, RenderSettings(spp=4, seed=7, threads=1, batch_pixels=37)).combined
+    b = render(sc, RenderSettings(spp=4, seed=7, threads=2, batch_pixels=37)).combined
     c = render(sc, RenderSettings(spp=4, seed=8, threads=1)).combined
     np.testing.assert_array_equal(a, b)
     assert np.abs(a - c).max() > 0

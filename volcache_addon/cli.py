@@ -128,8 +128,9 @@ def build_parser():
                         "(noisier; docs/cache.md §9)")
     c.add_argument("--surface-paths", type=_number(int, 1, what="an integer >= 1"), default=1,
                    metavar="K",
-                   help="cache methods: paths traced from each camera sample that reaches a "
-                        "surface, averaged (default: 1; 2-4 give the surfaces more samples than "
+                   help="cache methods: surface paths per camera sample, each from a camera "
+                        "ray of its own through the pixel, averaged (default: 1, the fog's own "
+                        "ray; 2-4 give the surfaces, their edges and shadows more samples than "
                         "the fog's march, docs/cache.md §10)")
     c.add_argument("--march-stride", type=_number(int, 1, what="an integer >= 1"), default=None,
                    metavar="K",

@@ -137,10 +137,11 @@ def _annotations():
                         "and take longer"),
         "surface_paths": IntProperty(
             name="Surface Paths", default=1, min=1, max=64, soft_max=8,
-            description="Paths traced from each camera sample that reaches a surface, "
-                        "averaged. Surfaces then get more samples than the fog in front "
-                        "of them, which the cache makes cheap: 2 to 4 render the sample "
-                        "scenes cleanest for the time"),
+            description="Surface paths per camera sample, each through a point of "
+                        "the pixel of its own, averaged. Surfaces, their edges and "
+                        "shadows then get more samples than the fog in front of them, "
+                        "which the cache makes cheap: 2 to 4 render the sample scenes "
+                        "cleanest for the time"),
         "march_stride": IntProperty(
             name="March Stride", default=1, min=1, max=64, soft_max=16,
             description="Each camera sample looks the cache up at every n-th march step "

@@ -39,11 +39,18 @@ covers it (`cache_bounces`, on; `_Tracer._cached_multiple`): each such
 segment adds ∫ T c L_multiple ds at one free-flight point, and a scatter at
 a covered point keeps only its single scattering (its path's scattering
 ends there), so uncovered fog stays path traced. With `surface_paths` K > 1
-the tracer runs K paths from each camera ray's t_tail (their first vertices
-stratified together over the pixel's m K) and averages them: the surfaces
-get K times the samples of the march, whose lookups and lamp samples cost
-more per sample. Light objects stay invisible to camera rays, as in the
-path tracer.
+each camera sample's tail is K tails, each from a camera ray of its own
+through the pixel (positions and first vertices stratified together over
+the pixel's m K), averaged: the pixel is ∫ (march + tail) over its area,
+two integrals that need not share their positions, so the surfaces, their
+edges and shadows get K times the samples of the march, whose lookups and
+lamp samples cost more per sample. Light objects stay invisible to camera
+rays, as in the path tracer.
+
+Batches (camera rays of one pass, in runs of pixels) are independent, each
+with generators seeded by (seed, pass, batch) and its own fork of the
+tracer, and run on the session's threads; they are splatted in plan order,
+so the image does not depend on the thread count (`core/batches.py`).
 
 single_scattering="direct" (an option; the paper, and the default, cache
 both): no single-scattering cache; `_DirectLights` estimates the
@@ -87,6 +94,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ..batches import ordered
 from ..errors import Cancelled, SceneError
 from ..film import Film, PathAccumulator, PreviewThrottle
 from ..interpolation import RadianceCache
@@ -132,6 +140,24 @@ def march_stride(settings):
     k = 1 / 2 / 4 for 1 / 0.5 / 0.3 of the rendering time."""
     k = settings.march_stride
     return int(k) if k else 1
+
+
+def _add_to(values, idx, add):
+    """values[:, idx] += add for values (layers, N, 3), idx possibly repeated."""
+    if len(idx) < 2 or (np.diff(idx) > 0).all():
+        values[:, idx] += add
+        return
+    n = values.shape[1]
+    for li in range(values.shape[0]):
+        for c in range(3):
+            values[li, :, c] += np.bincount(idx, weights=add[li, :, c], minlength=n)
+
+
+class _BatchResult:
+    """What one rendered batch hands back to be splatted in plan order."""
+
+    __slots__ = ("pixel", "acc", "span", "cov_sum", "cov_cnt", "lookups", "uncovered",
+                 "direct_rays", "rays", "shadow_rays", "bounce_lookups", "tail_rays")
 
 
 class MarchBatch:
@@ -191,18 +217,19 @@ class _Marcher:
         t = -b + np.sqrt(np.maximum(disc, 0.0))
         return np.where(disc >= 0, np.maximum(t, 0.0), 0.0)
 
-    def batch(self, pass_i, b_i, start, stop, m):
-        mb = MarchBatch()
-        rng = np.random.default_rng([self.seed & 0xFFFFFFFF, pass_i, b_i, 0x3A7C4])
+    def camera(self, rng, pixel, index, m):
+        """Camera rays of pixels `pixel` at sample `index` of a pass of m per
+        pixel (stratified jittered offsets): (o, d, tmax)."""
         W, H = self.W, self.H
-        j = np.arange(start, stop)
-        pixel = j // m
-        sub = pixel_offsets(rng, j % m, m)
+        sub = pixel_offsets(rng, index, m)
         u = ((pixel % W) + sub[:, 0]) / W
         v = ((pixel // W) + sub[:, 1]) / H
         o, d, tmax = self.scene.camera.rays(u, v)
-        tmax = np.asarray(tmax, np.float64).copy()
-        n = len(j)
+        return o, d, np.asarray(tmax, np.float64).copy()
+
+    def tails(self, o, d, tmax):
+        """Where each ray's cached part ends and the tracer takes over:
+        (t_tail, traced: a surface or the far fog follows, escaped)."""
         hits = self.caster.intersect(o, d, tmax)
         hit = hits.hit
         t_tail = tmax.copy()
@@ -212,27 +239,40 @@ class _Marcher:
             cos = np.abs(dot(hits.normal[k], d[k]))
             back = TAIL_OFFSETS * self.caster.offset(ph) / np.maximum(cos, MIN_TAIL_COS)
             t_tail[k] = np.maximum(hits.t[k] - back, 0.0)
-        cut = np.zeros(n, bool)
+        cut = np.zeros(len(o), bool)
         if self.world and self.medium:
             te = self._sphere_exit(o, d)
             cut = te < t_tail
             t_tail = np.minimum(t_tail, te)
-        mb.pixel, mb.sample, mb.o, mb.d, mb.tmax, mb.t_tail = pixel, j % m, o, d, tmax, t_tail
-        mb.traced = hit | cut
-        mb.escaped = ~mb.traced
-        mb.starts = mb.ends = mb.Lm = None
+        traced = hit | cut
+        return t_tail, traced, ~traced
+
+    def transmittance(self, o, d, t):
+        """T(0, t) of each ray (N, 3), and its in-medium intervals and length."""
         if not self.medium:
-            mb.T_tail = np.ones((n, 3))
+            return np.ones((len(o), 3)), None, None, None
+        starts, ends = self.geom.intervals(o, d, t)
+        with np.errstate(invalid="ignore"):
+            Lm = np.where(np.isfinite(starts), ends - starts, 0.0).sum(axis=1)
+        return np.exp(-self.sigma_t[None, :] * Lm[:, None]), starts, ends, Lm
+
+    def batch(self, pass_i, b_i, start, stop, m):
+        mb = MarchBatch()
+        rng = np.random.default_rng([self.seed & 0xFFFFFFFF, pass_i, b_i, 0x3A7C4])
+        j = np.arange(start, stop)
+        pixel = j // m
+        o, d, tmax = self.camera(rng, pixel, j % m, m)
+        n = len(j)
+        t_tail, traced, escaped = self.tails(o, d, tmax)
+        mb.pixel, mb.sample, mb.o, mb.d, mb.tmax, mb.t_tail = pixel, j % m, o, d, tmax, t_tail
+        mb.traced, mb.escaped = traced, escaped
+        mb.T_tail, mb.starts, mb.ends, mb.Lm = self.transmittance(o, d, t_tail)
+        if not self.medium:
             mb.ray = mb.q = np.zeros(0, np.int64)
             mb.x = np.zeros((0, 3))
             mb.w = np.zeros((0, 3))
             return mb
-        starts, ends = self.geom.intervals(o, d, t_tail)
-        mb.starts, mb.ends = starts, ends
-        with np.errstate(invalid="ignore"):
-            Lm = np.where(np.isfinite(starts), ends - starts, 0.0).sum(axis=1)
-        mb.Lm = Lm          # in-medium length of [0, t_tail]
-        mb.T_tail = np.exp(-self.sigma_t[None, :] * Lm[:, None])
+        starts, ends, Lm = mb.starts, mb.ends, mb.Lm   # Lm: in-medium length of [0, t_tail]
         # stratified jittered steps over the in-medium length [0, Lm]; with a
         # stride k a ray takes every k-th step from its class c (weight k)
         ns = np.ceil(Lm / self.step).astype(np.int64)
@@ -536,84 +576,49 @@ class _Session:
     def render(self, cancel, preview=None):
         t0 = time.perf_counter()
         settings, plan, W, H = self.settings, self.plan, self.W, self.H
-        seed = int(settings.seed) & 0xFFFFFFFF
         records = self.placer.records()
-        caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind,
-                                   pool=self.pool) for k in CACHES}
-        tracer, direct = self.tracer, self.direct
+        # batches run on the session's threads (each lookup then on its own
+        # batch's thread: a worker must not wait on the pool it runs on)
+        caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind)
+                  for k in CACHES}
+        for c in caches.values():
+            c.lookup(np.zeros((0, 3)))   # its columns, built once before threads share it
+        tracer = self.tracer
         # the rest of the camera paths (surfaces' bounces) takes the multiple
         # scattering in the fog from the cache where it covers
         tracer.multiple_cache = (caches["multiple"] if settings.cache_bounces
                                  and "multiple" in self.placer.active else None)
         tracer.cache_lookups = 0
-        self.direct_rays = self.uncovered = 0
+        self.direct_rays = self.uncovered = self.tail_rays = 0
         self.lookups = {k: 0 for k in CACHES}
         film = Film(W, H)
         previews = PreviewThrottle(preview)
         n_pix = W * H
         cov_sum = np.zeros((n_pix, 3))
         cov_cnt = np.zeros((n_pix, 2))   # points that looked up the single, the multiple cache
-        bg = tracer.lights.background
+
+        def work(i, worker_cancel):
+            return self._render_batch(plan[i], caches, tracer.fork(), worker_cancel)
+
         pass_now = plan[0][0] if plan else 0
-        for i, (pass_i, m, b_i, s0, s1) in enumerate(plan):
-            if cancel is not None and cancel():
-                raise Cancelled()
-            if pass_i != pass_now:
+        # splatted in plan order: the image does not depend on the threads
+        for i, res in ordered(len(plan), work, self.pool, cancel):
+            if plan[i][0] != pass_now:
                 film.end_pass()
-                pass_now = pass_i
+                pass_now = plan[i][0]
                 previews.after_pass(film)
-            mb = self.marcher.batch(pass_i, b_i, s0, s1, m)
-            N = len(mb.pixel)
-            acc = PathAccumulator(N)
-            if len(mb.x):
-                # the multiple cache is smooth: it is looked up at every
-                # MULTIPLE_EVERY-th step of the march (docs/cache.md §4)
-                km = max(1, MULTIPLE_EVERY // self.stride)
-                sel = np.nonzero(self.marcher.every(mb, pass_i, km))[0]
-                for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
-                    if k not in self.placer.active:
-                        continue
-                    pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
-                    L, ws, ok = caches[k].lookup(pts)
-                    self.lookups[k] += len(pts)
-                    val = (mb.w if idx is None else mb.w[idx]) * L * wk
-                    for c in range(3):
-                        acc.values[li, :, c] += np.bincount(ray, weights=val[:, c], minlength=N)
-                    px = mb.pixel[ray]
-                    bad = (~ok).astype(float)
-                    self.uncovered += int(bad.sum())
-                    cov_sum[:, li - 1] += np.bincount(px, weights=ws, minlength=n_pix)
-                    cov_sum[:, 2] += np.bincount(px, weights=bad, minlength=n_pix)
-                    cov_cnt[:, li - 1] += np.bincount(px, minlength=n_pix)
-            if direct:
-                rng_d = np.random.default_rng([seed, pass_i, b_i, 0xDE17A])
-                self.direct_rays += direct.add(mb, rng_d, acc.values[1], m, seed, pass_i)
-            # the rest of each camera path: the path tracer from t_tail on
-            tr = np.nonzero(mb.traced)[0]
-            if len(tr):
-                rng = np.random.default_rng([seed, pass_i, b_i, 0x7AC3])
-                # K paths per camera sample (their first vertices stratified
-                # together over the pixel's m K), averaged
-                K = max(1, int(settings.surface_paths))
-                # at most a batch of paths per trace: memory stays that of K = 1
-                step = max(1, int(settings.batch_pixels) // K)
-                for c0 in range(0, len(tr), step):
-                    tc = tr[c0:c0 + step]
-                    rep = np.repeat(tc, K)
-                    j = np.tile(np.arange(K), len(tc))
-                    tracer.strata = (PixelStrata(mb.pixel[rep], mb.sample[rep] * K + j, m * K,
-                                                 settings.seed, pass_i) if m * K > 1 else None)
-                    o2 = mb.o[rep] + mb.d[rep] * mb.t_tail[rep, None]
-                    tmax2 = np.maximum(mb.tmax[rep] - mb.t_tail[rep], 0.0)
-                    sub = tracer.trace(o2, mb.d[rep].copy(), tmax2, rng, cancel).values
-                    if K > 1:
-                        sub = sub.reshape(sub.shape[0], len(tc), K, 3).mean(axis=2)
-                    acc.values[:, tc] += sub * mb.T_tail[tc][None]
-            if bg is not None:
-                e = np.nonzero(mb.escaped)[0]
-                if len(e):
-                    acc.values[0, e] += bg.eval_dir(mb.d[e]) * mb.T_tail[e]
-            film.splat(mb.pixel, acc)
+            film.splat(res.pixel, res.acc)
+            lo, hi = res.span
+            cov_sum[lo:hi] += res.cov_sum
+            cov_cnt[lo:hi] += res.cov_cnt
+            for k, n in res.lookups.items():
+                self.lookups[k] += n
+            self.uncovered += res.uncovered
+            self.direct_rays += res.direct_rays
+            tracer.rays += res.rays
+            tracer.shadow_rays += res.shadow_rays
+            tracer.cache_lookups += res.bounce_lookups
+            self.tail_rays += res.tail_rays
             self.report((i + 1) / len(plan), "rendering")
         film.end_pass()
         layers = film.layers()
@@ -622,6 +627,100 @@ class _Session:
         layers["Coverage"] = cov.reshape(H, W, 3).astype(np.float32)
         self.t_render = time.perf_counter() - t0
         return layers
+
+    def _render_batch(self, item, caches, tracer, cancel):
+        """One batch of the plan: its camera rays' march lookups, lamp
+        samples and tracer paths, with its own generators (seeded by seed,
+        pass and batch) and its own fork of the tracer, so batches are
+        independent of each other and of the thread they run on."""
+        pass_i, m, b_i, s0, s1 = item
+        settings = self.settings
+        seed = int(settings.seed) & 0xFFFFFFFF
+        mb = self.marcher.batch(pass_i, b_i, s0, s1, m)
+        N = len(mb.pixel)
+        out = _BatchResult()
+        out.pixel = mb.pixel
+        lo, hi = (int(mb.pixel.min()), int(mb.pixel.max()) + 1) if N else (0, 0)
+        out.span = (lo, hi)
+        out.cov_sum, out.cov_cnt = np.zeros((hi - lo, 3)), np.zeros((hi - lo, 2))
+        out.lookups = {k: 0 for k in CACHES}
+        out.uncovered = out.direct_rays = 0
+        acc = PathAccumulator(N)
+        if len(mb.x):
+            # the multiple cache is smooth: it is looked up at every
+            # MULTIPLE_EVERY-th step of the march (docs/cache.md §4)
+            km = max(1, MULTIPLE_EVERY // self.stride)
+            sel = np.nonzero(self.marcher.every(mb, pass_i, km))[0]
+            for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
+                if k not in self.placer.active:
+                    continue
+                pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
+                L, ws, ok = caches[k].lookup(pts)
+                out.lookups[k] += len(pts)
+                val = (mb.w if idx is None else mb.w[idx]) * L * wk
+                for c in range(3):
+                    acc.values[li, :, c] += np.bincount(ray, weights=val[:, c], minlength=N)
+                px = mb.pixel[ray] - lo
+                bad = (~ok).astype(float)
+                out.uncovered += int(bad.sum())
+                out.cov_sum[:, li - 1] += np.bincount(px, weights=ws, minlength=hi - lo)
+                out.cov_sum[:, 2] += np.bincount(px, weights=bad, minlength=hi - lo)
+                out.cov_cnt[:, li - 1] += np.bincount(px, minlength=hi - lo)
+        if self.direct:
+            rng_d = np.random.default_rng([seed, pass_i, b_i, 0xDE17A])
+            out.direct_rays = self.direct.add(mb, rng_d, acc.values[1], m, seed, pass_i)
+        # the rest of each camera path: the path tracer from t_tail on
+        rng = np.random.default_rng([seed, pass_i, b_i, 0x7AC3])
+        K = max(1, int(settings.surface_paths))
+        out.tail_rays = 0
+        if K == 1:
+            self._tails(pass_i, np.arange(N), mb.pixel, mb.sample, m, mb.o, mb.d, mb.tmax,
+                        mb.t_tail, mb.traced, mb.T_tail, acc, tracer, rng, cancel, 1)
+        else:
+            # K tails per camera sample, each from a camera ray of its own
+            # through the pixel, stratified with the others over the
+            # pixel's m K: the pixel is ∫ (march + tail), two integrals over
+            # its area, so the tails may take K times the march's positions
+            # (the surfaces' edges and shadows are sampled m K times), and
+            # at most a batch of them at once (memory as with K = 1)
+            rng_c = np.random.default_rng([seed, pass_i, b_i, 0x7A115])
+            step = max(1, int(settings.batch_pixels) // K)
+            for c0 in range(0, N, step):
+                tc = np.arange(c0, min(c0 + step, N))
+                rep = np.repeat(tc, K)
+                pixel, index = mb.pixel[rep], mb.sample[rep] * K + np.tile(np.arange(K), len(tc))
+                o, d, tmax = self.marcher.camera(rng_c, pixel, index, m * K)
+                t_tail, traced, _ = self.marcher.tails(o, d, tmax)
+                T_tail = self.marcher.transmittance(o, d, t_tail)[0]
+                out.tail_rays += len(o)
+                self._tails(pass_i, rep, pixel, index, m * K, o, d, tmax, t_tail, traced,
+                            T_tail, acc, tracer, rng, cancel, K)
+        out.acc = acc
+        out.rays, out.shadow_rays = tracer.rays, tracer.shadow_rays
+        out.bounce_lookups = tracer.cache_lookups
+        return out
+
+    def _tails(self, pass_i, of, pixel, index, mk, o, d, tmax, t_tail, traced, T_tail, acc,
+               tracer, rng, cancel, K):
+        """Rays o, d of camera samples `of` (batch indices; K rays each):
+        the tracer from t_tail on where a surface or far fog follows, else
+        the World; each adds T(0, t_tail) x its value / K to its sample.
+        The tracer's first vertices are stratified over the pixel's mk."""
+        tr = np.nonzero(traced)[0]
+        step = max(1, int(self.settings.batch_pixels))   # paths per trace
+        for c0 in range(0, len(tr), step):
+            tc = tr[c0:c0 + step]
+            tracer.strata = (PixelStrata(pixel[tc], index[tc], mk, self.settings.seed, pass_i)
+                             if mk > 1 else None)
+            o2 = o[tc] + d[tc] * t_tail[tc, None]
+            tmax2 = np.maximum(tmax[tc] - t_tail[tc], 0.0)
+            sub = tracer.trace(o2, d[tc].copy(), tmax2, rng, cancel).values
+            _add_to(acc.values, of[tc], sub * (T_tail[tc] / K)[None])
+        bg = tracer.lights.background
+        if bg is not None:
+            e = np.nonzero(~traced)[0]
+            if len(e):
+                _add_to(acc.values[:1], of[e], (bg.eval_dir(d[e]) * (T_tail[e] / K))[None])
 
     def stats(self):
         settings, params, placer = self.settings, self.params, self.placer
@@ -667,6 +766,7 @@ class _Session:
             "extension_rays": self.tracer.rays,
             "shadow_rays": self.tracer.shadow_rays,
             "point_light_direct_rays": getattr(self, "direct_rays", 0),
+            "tail_camera_rays": getattr(self, "tail_rays", 0),
         }
         for k in CACHES:
             r = records[k]

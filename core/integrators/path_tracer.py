@@ -86,14 +86,13 @@ tests/test_parity_lights.py):
 
 from __future__ import annotations
 
-import collections
 import concurrent.futures
 import copy
-import threading
 import time
 
 import numpy as np
 
+from ..batches import ordered
 from ..errors import Cancelled
 from ..film import Film, PathAccumulator, PreviewThrottle
 from ..lights import LightSet
@@ -113,7 +112,6 @@ RR_START = 3          # bounces before Russian roulette may end a path
 PASS_SPP = 16         # samples per pixel per pass with a fixed sample count
 BUDGET_PASS_SPP = 1   # samples per pixel per pass with a time budget
 PROGRESS_EVERY = 0.25  # seconds between progress callbacks
-POLL = 0.05           # seconds between cancel checks while waiting for workers
 
 
 def _geometry(scene, threads):
@@ -198,7 +196,7 @@ class _Tracer:
         per-batch state (strata, bounce depth) and ray counters: one per
         batch when batches run on several threads."""
         t = copy.copy(self)
-        t.rays = t.shadow_rays = 0
+        t.rays = t.shadow_rays = t.cache_lookups = 0
         t.strata = None
         t.depth = 0
         return t
@@ -757,10 +755,6 @@ def _next_pass_spp(settings, done_spp, elapsed, spp_time):
     return max(0, min(PASS_SPP, fit, max(want, 1)))
 
 
-class _PassAborted(Exception):
-    """Internal: the time budget ran out during a pass (it is discarded)."""
-
-
 def _run_pass(scene, settings, tracer, film, pass_i, m, W, H, batch, t_start, done_spp, n_paths,
               report, cancel, pool=None):
     """One pass of m samples per pixel, in batches; returns (paths traced so
@@ -777,7 +771,6 @@ def _run_pass(scene, settings, tracer, film, pass_i, m, W, H, batch, t_start, do
     total = n_pix * m
     budget = settings.time_budget
     starts = range(0, total, batch)
-    stop = threading.Event()
 
     def work(b_i, worker_cancel):
         start = starts[b_i]
@@ -793,9 +786,6 @@ def _run_pass(scene, settings, tracer, film, pass_i, m, W, H, batch, t_start, do
         acc = t.trace(o, d, np.asarray(tmax, np.float64).copy(), rng, worker_cancel)
         return pixel, acc, t.rays, t.shadow_rays
 
-    def over_budget():
-        return budget is not None and done_spp > 0 and time.perf_counter() - t_start > budget
-
     def finish(b_i, res):
         nonlocal n_paths
         pixel, acc, rays, shadow = res
@@ -808,48 +798,12 @@ def _run_pass(scene, settings, tracer, film, pass_i, m, W, H, batch, t_start, do
         else:
             report((done_spp * n_pix + starts[b_i] + len(pixel)) / (settings.spp * n_pix))
 
-    if pool is None or len(starts) == 1:
-        for b_i in range(len(starts)):
-            if cancel is not None and cancel():
-                raise Cancelled()
-            if over_budget():
-                return n_paths, True
-            finish(b_i, work(b_i, cancel))
-        return n_paths, False
-
-    # at most one batch per worker in flight (plus the one being splatted):
-    # memory stays a few batches whatever the image size
-    ahead = pool._max_workers
-    queue = collections.deque()
-    nxt = 0
-    try:
-        while nxt < len(starts) or queue:
-            while nxt < len(starts) and len(queue) < ahead:
-                if cancel is not None and cancel():
-                    raise Cancelled()
-                if over_budget():
-                    raise _PassAborted()
-                queue.append((nxt, pool.submit(work, nxt, stop.is_set)))
-                nxt += 1
-            b_i, fut = queue[0]
-            while True:
-                try:
-                    res = fut.result(timeout=POLL)
-                    break
-                except concurrent.futures.TimeoutError:
-                    if cancel is not None and cancel():
-                        raise Cancelled() from None
-                    if over_budget():
-                        raise _PassAborted() from None
-            queue.popleft()
-            finish(b_i, res)
-    except _PassAborted:
-        return n_paths, True
-    finally:
-        if queue:   # cancelled or aborted: stop the workers and wait for them
-            stop.set()
-            concurrent.futures.wait([f for _, f in queue])
-    return n_paths, False
+    batches = ordered(len(starts), work, pool, cancel,
+                      lambda: budget is not None and done_spp > 0
+                      and time.perf_counter() - t_start > budget)
+    for b_i, res in batches:
+        finish(b_i, res)
+    return n_paths, batches.aborted
 
 
 def render_pt(scene, settings, progress=None, cancel=None, preview=None):
