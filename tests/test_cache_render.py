@@ -43,9 +43,12 @@ def test_record_free_setting_gives_the_path_tracers_answer():
     """radius_min = radius_max = 1e-4: every march point gets a record of its
     own (no interpolation), so the cache renders the estimator's unbiased
     values along the rays, and surfaces are path traced: every layer matches
-    the path tracer within noise (two seeds each, image means)."""
+    the path tracer within noise (two seeds each, image means). Four tails
+    per camera sample: with one, the Surface layer's fireflies scatter its
+    mean by 15% from seed to seed, more than two seeds can bound."""
     sc = lamp_box()
-    res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4, seed=s))
+    res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4, seed=s,
+                           surface_paths=4))
            for s in (1, 2)]
     for r in res:
         st = r.stats
@@ -483,13 +486,15 @@ class _FlatCache:
         return np.ones(len(x))
 
 
-def _trace(scene, cache, n, seed, o=None, d=None):
+def _trace(scene, cache, n, seed, o=None, d=None, thin_q=None, counts=None):
     """The tracer of the cache renderer on n camera rays of `scene` (or the
-    given rays), with `cache` as its multiple cache; per-layer sums (3, n, 3)."""
+    given rays), with `cache` as its multiple cache; per-layer sums (3, n, 3).
+    `counts`: a dict that gets the tracer's shadow rays."""
     from volcache.core.integrators.path_tracer import _geometry, _Tracer
     caster, geom = _geometry(scene, 1)
     tr = _Tracer(scene, RenderSettings(), caster, geom)
     tr.multiple_cache = cache
+    tr.thin_q = thin_q
     rng = np.random.default_rng(seed)
     if o is None:
         o, d, tmax = scene.camera.rays(rng.random(n), rng.random(n))
@@ -498,7 +503,29 @@ def _trace(scene, cache, n, seed, o=None, d=None):
     out = tr.trace(np.asarray(o, float), np.asarray(d, float), np.asarray(tmax, float).copy(),
                    rng, None).values
     caster.close()
+    if counts is not None:
+        counts["shadow_rays"] = tr.shadow_rays
     return out, tr.cache_lookups
+
+
+def test_thin_segment_roulette_keeps_every_layer():
+    """thin_q = 1 leaves every segment's lamp sample and cache lookup to
+    Russian roulette (probability 1 - e^-τ, weight its inverse): every
+    layer's mean stays that of thin_q off within noise, for fewer shadow
+    rays and lookups. Dropping the weight, or letting the draw decide
+    whether a covered scatter ends its path, fails it."""
+    sc = lamp_box()
+    n = 60_000
+    cache = _FlatCache([0.02, 0.03, 0.04])
+    c_off, c_on = {}, {}
+    off, look_off = _trace(sc, cache, n, 1, counts=c_off)
+    on, look_on = _trace(sc, cache, n, 2, thin_q=1.0, counts=c_on)
+    assert look_on < 0.8 * look_off and c_on["shadow_rays"] < 0.9 * c_off["shadow_rays"]
+    for layer in range(3):
+        m0, m1 = (x[layer].mean(axis=0) for x in (off, on))
+        s0, s1 = (x[layer].std(axis=0) / np.sqrt(n) for x in (off, on))
+        assert (np.abs(m0 - m1) < 4 * np.hypot(s0, s1) + 1e-12).all(), (layer, m0, m1)
+        assert m0.min() > 0
 
 
 def test_bounce_cache_of_zero_is_the_volume_bounce_limit_of_zero():

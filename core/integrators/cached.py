@@ -110,6 +110,7 @@ MULTIPLE_EVERY = 4         # the multiple cache is looked up at every 4th march 
 MAX_SWEEPS = 4             # placement passes over the render's rays (see phase 1)
 TAIL_OFFSETS = 8.0         # t_tail = t_hit - 8 ray offsets / max(|cos|, MIN_TAIL_COS)
 MIN_TAIL_COS = 0.05
+THIN_Q = 0.05              # tracer segments with 1 - e^-τ below this: roulette (_Tracer._thin_roulette)
 
 
 def default_march_step(scene):
@@ -589,6 +590,9 @@ class _Session:
         tracer.multiple_cache = (caches["multiple"] if settings.cache_bounces
                                  and "multiple" in self.placer.active else None)
         tracer.cache_lookups = 0
+        # the tails' first segments, a few ray offsets long, are mostly left
+        # to Russian roulette: 36% of patio's lookups, 0.6% of their light
+        tracer.thin_q = THIN_Q
         self.direct_rays = self.uncovered = self.tail_rays = 0
         self.lookups = {k: 0 for k in CACHES}
         film = Film(W, H)

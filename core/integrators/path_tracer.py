@@ -190,6 +190,9 @@ class _Tracer:
         # or None: see _cached_multiple
         self.multiple_cache = None
         self.cache_lookups = 0
+        # Russian roulette on the segment estimates of optically thin
+        # segments (_thin_roulette); None: every segment (the path tracer)
+        self.thin_q = None
 
     def fork(self):
         """A copy sharing the scene data, caster and lights, with its own
@@ -273,8 +276,32 @@ class _Tracer:
             contrib *= self.geom.transmittance(rows(o, v), rows(wi_m, v), tmax[v])
         acc.add(self._layer(first[mv], nvert[mv]), path[mv], scale_rows(contrib, scale))
 
+    def _thin_roulette(self, rng, live, Lm):
+        """(est, weight): the segments of `live` whose lamp sample and cache
+        lookup are taken, and their weight (None: all 1). With thin_q set,
+        a segment of optical thickness τ is estimated with probability
+        min(1, (1 - e^-τ) / thin_q), weight 1/p: its estimates are of
+        order 1 - e^-τ, so an optically thin one (the cache renderer's
+        tails start a few ray offsets in front of their surface) costs a
+        shadow ray and a lookup for almost nothing. Unbiased: each term
+        keeps its expectation, and a scatter's coverage (which ends its
+        path) does not depend on the draw."""
+        if self.thin_q is None or not live.any():
+            return live, None
+        with np.errstate(invalid="ignore"):
+            p = np.minimum(1.0, -np.expm1(-float(self.sigma_t.mean()) * Lm) / self.thin_q)
+        k = np.nonzero(live & (p < 1.0))[0]
+        if not len(k):
+            return live, None
+        kept = rng.random(len(k)) < p[k]
+        est = live.copy()
+        est[k[~kept]] = False
+        w = np.ones(len(live))
+        w[k[kept]] = 1.0 / p[k[kept]]
+        return est, w
+
     def _cached_multiple(self, rng, acc, path, o, d, starts, ends, Lm, may, scatter, t_sc,
-                         first, eff):
+                         first, eff, look=None, seg_w=None):
         """The cache renderer's multiple scattering along the tracer's
         in-medium segments (the light of surfaces' bounces that scatters in
         the fog, of which path tracing gives the noisiest part): with c(x)
@@ -284,11 +311,13 @@ class _Tracer:
         its path's scattering (terminal: only the emitters its continuation
         hits, which with the segment's NEE are single scattering, are still
         counted). Uncovered points stay path traced, so the sum is
-        ∫ T [c L_cache + (1 - c) L_path] ds. Returns `covered` (N,) bool: the
-        scatter points (of `scatter`) the cache covers."""
+        ∫ T [c L_cache + (1 - c) L_path] ds. `look` (default `may`): the
+        segments that look up, `seg_w` their weights (_thin_roulette).
+        Returns `covered` (N,) bool: the scatter points (of `scatter` and
+        `may`) the cache covers."""
         n = len(path)
         covered = np.zeros(n, bool)
-        k = np.nonzero(may)[0]
+        k = np.nonzero(may if look is None else look)[0]
         sig = float(np.mean(self.sigma_t))
         if len(k):
             L = Lm[k]
@@ -305,6 +334,8 @@ class _Tracer:
                 self.cache_lookups += len(x)
                 w = np.exp(-self.sigma_t[None, :] * s[g, None]) / q[g, None]
                 val = eff(kg) * w * Lc * ok[:, None]
+                if seg_w is not None:
+                    val *= seg_w[kg, None]
                 j = np.nonzero(max3(val) > 0)[0]
                 if len(j):
                     acc.add(np.where(first[kg[j]] == 0, 0, 2), path[kg[j]], rows(val, j))
@@ -549,16 +580,21 @@ class _Tracer:
                                         prev_pdf, prev_n, mis_scale, first, nvert,
                                         eq_ratio[:, eq_cols[i]] if i in eq_cols else None)
                 live = ~terminal & (Lm > 0)
-                if len(lights) and live.any():
-                    e = None if live.all() else np.nonzero(live)[0]
-                    args = tuple(_sub(x, e) for x in (path, o, d, starts, ends, Lm, beta, ratio))
+                # the segment estimates (lamp sample, cache lookup) of optically
+                # thin segments by Russian roulette (an option: thin_q)
+                est, seg_w = self._thin_roulette(rng, live, Lm)
+                if len(lights) and est.any():
+                    e = None if est.all() else np.nonzero(est)[0]
+                    b_est = beta if seg_w is None else scale_rows(beta, seg_w)
+                    args = tuple(_sub(x, e) for x in (path, o, d, starts, ends, Lm, b_est, ratio))
                     self._medium_nee(rng, acc, *args, _sub(hero, e), _sub(first, e),
                                      _sub(nvert, e))
                 if self.multiple_cache is not None:
                     # a scatter whose continuation would not be terminal anyway
                     may = live & (bounce < self.max_total) & (volume < self.max_volume)
                     covered_sc = self._cached_multiple(rng, acc, path, o, d, starts, ends, Lm,
-                                                       may, scatter, t_sc, first, eff)
+                                                       may, scatter, t_sc, first, eff,
+                                                       may & est, seg_w)
                 # at a scatter point, the NEE sampler's pdf over the free-flight
                 # pdf (before the event is booked): MIS weight of phase hits
                 k_sc = np.nonzero(scatter)[0]
