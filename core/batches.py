@@ -51,13 +51,20 @@ class ordered:
         stop = threading.Event()
         queue = collections.deque()
         nxt = 0
+
+        def fill():   # every worker busy; False: stop (aborted)
+            nonlocal nxt
+            while nxt < self.n and len(queue) < self.pool._max_workers:
+                if self._check():
+                    return False
+                queue.append((nxt, self.pool.submit(self.work, nxt, stop.is_set)))
+                nxt += 1
+            return True
+
         try:
             while nxt < self.n or queue:
-                while nxt < self.n and len(queue) < self.pool._max_workers:
-                    if self._check():
-                        return
-                    queue.append((nxt, self.pool.submit(self.work, nxt, stop.is_set)))
-                    nxt += 1
+                if not fill():
+                    return
                 i, fut = queue[0]
                 while True:
                     try:
@@ -67,6 +74,9 @@ class ordered:
                         if self._check():
                             return
                 queue.popleft()
+                # the workers go on while the caller consumes this result
+                if not fill():
+                    return
                 yield i, res
         finally:
             if queue:   # cancelled, aborted or closed early: stop the workers, wait for them

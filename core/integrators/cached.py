@@ -95,7 +95,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from ..batches import ordered
-from ..errors import Cancelled, SceneError
+from ..errors import SceneError
 from ..film import Film, PathAccumulator, PreviewThrottle
 from ..interpolation import RadianceCache
 from ..placement import CACHES, Placer, resolve_params
@@ -551,14 +551,29 @@ class _Session:
         self.report(0.0, "placing records")
         shrunk_now = _Shrunk(placer)
         shrunk_before = None
+        # the next batch's camera rays and march points are made on a thread
+        # of their own while this one's are covered
+        ahead = ThreadPoolExecutor(1, thread_name_prefix="volcache-march") if self.pool else None
+
+        def march(i, stop):
+            pass_i, m, b_i, s0, s1 = plan[i]
+            return self.marcher.batch(pass_i, b_i, s0, s1, m)
+        try:
+            self._sweeps(cancel, every_point, placer, plan, march, ahead, shrunk_now,
+                         shrunk_before)
+        finally:
+            if ahead is not None:
+                ahead.shutdown(wait=True)
+        self.t_place = time.perf_counter() - t0
+        return placer.records()
+
+    def _sweeps(self, cancel, every_point, placer, plan, march, ahead, shrunk_now,
+                shrunk_before):
         while True:
             self.sweeps += 1
             shrunk = placer.stats.shrunk_old
             self.n_points = 0
-            for i, (pass_i, m, b_i, s0, s1) in enumerate(plan):
-                if cancel is not None and cancel():
-                    raise Cancelled()
-                mb = self.marcher.batch(pass_i, b_i, s0, s1, m)
+            for i, mb in ordered(len(plan), march, ahead, cancel):
                 self.n_points += len(mb.x)
                 x = mb.x
                 if shrunk_before is not None and not every_point:
@@ -569,8 +584,6 @@ class _Session:
             if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
                 break
             shrunk_before, shrunk_now = shrunk_now, _Shrunk(placer)
-        self.t_place = time.perf_counter() - t0
-        return placer.records()
 
     # ---- phase 2: render with the final caches (one index build, so a loaded
     # cache and a freshly placed one sum in the same order)
