@@ -204,6 +204,21 @@ def test_time_budget_averages_finished_passes():
     np.testing.assert_allclose(res.combined[..., :3].mean(axis=(0, 1)), expected, rtol=0.03)
 
 
+def test_budget_passes_leave_a_margin_for_their_own_spread():
+    """A pass the time budget cuts short is discarded, so each planned pass
+    must take at most 0.85 of what is left at the last pass's speed, and
+    one is still planned while a sample fits in that share."""
+    from volcache.core.integrators.path_tracer import PASS_SPP, _next_pass_spp
+    s = RenderSettings(time_budget=10.0)
+    assert _next_pass_spp(s, 0, 0.0, 0.0) == 1
+    for elapsed in np.linspace(0.5, 9.99, 60):
+        for spp_time in (0.01, 0.05, 0.2, 0.7):
+            m = _next_pass_spp(s, 3, elapsed, spp_time)
+            left = 10.0 - elapsed
+            assert 0 <= m <= PASS_SPP and m * spp_time <= 0.85 * left + 1e-12, (elapsed, spp_time)
+            assert (m >= 1) == (0.85 * left >= spp_time), (elapsed, spp_time, m)
+
+
 def test_resolution_scale_progress_and_stats():
     sc = room_scene()
     seen = []

@@ -111,6 +111,7 @@ EQ_MIX = 0.5          # share of conditional free flight in the NEE distance mix
 RR_START = 3          # bounces before Russian roulette may end a path
 PASS_SPP = 16         # samples per pixel per pass with a fixed sample count
 BUDGET_PASS_SPP = 1   # samples per pixel per pass with a time budget
+BUDGET_FIT = 0.85     # a budget's next pass is planned to take at most this share of what is left
 PROGRESS_EVERY = 0.25  # seconds between progress callbacks
 
 
@@ -780,13 +781,16 @@ def _next_pass_spp(settings, done_spp, elapsed, spp_time):
     """Samples per pixel of the next pass, 0 when done. A fixed count goes in
     passes of PASS_SPP. With a time budget the first pass has 1 sample, later
     ones as many as take about a tenth of the budget (at most PASS_SPP, so
-    the first vertex stays stratified) and fit in what is left."""
+    the first vertex stays stratified) and fit in BUDGET_FIT of what is
+    left: a pass the budget cuts short is discarded, and one sized to end
+    exactly at the budget was cut about every other render (patio: 102
+    against 120 spp in the same 30 s), so the last passes shrink instead."""
     if settings.time_budget is None:
         return min(PASS_SPP, settings.spp - done_spp)
     if done_spp == 0:
         return BUDGET_PASS_SPP
     left = settings.time_budget - elapsed
-    fit = int(left / max(spp_time, 1e-9))
+    fit = int(BUDGET_FIT * left / max(spp_time, 1e-9))
     want = int(0.1 * settings.time_budget / max(spp_time, 1e-9))
     return max(0, min(PASS_SPP, fit, max(want, 1)))
 
