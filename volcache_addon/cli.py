@@ -131,7 +131,7 @@ def build_parser():
                    help="cache methods: surface paths per camera sample, each from a camera "
                         "ray of its own through the pixel, averaged (default: 1, the fog's own "
                         "ray; 2-4 give the surfaces, their edges and shadows more samples than "
-                        "the fog's march, docs/cache.md §10)")
+                        "the fog's march, docs/cache.md §10-11)")
     c.add_argument("--march-stride", type=_number(int, 1, what="an integer >= 1"), default=None,
                    metavar="K",
                    help="each camera sample looks the caches up at every K-th march step only "
