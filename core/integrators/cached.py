@@ -559,31 +559,26 @@ class _Session:
             pass_i, m, b_i, s0, s1 = plan[i]
             return self.marcher.batch(pass_i, b_i, s0, s1, m)
         try:
-            self._sweeps(cancel, every_point, placer, plan, march, ahead, shrunk_now,
-                         shrunk_before)
+            while True:
+                self.sweeps += 1
+                shrunk = placer.stats.shrunk_old
+                self.n_points = 0
+                for i, mb in ordered(len(plan), march, ahead, cancel):
+                    self.n_points += len(mb.x)
+                    x = mb.x
+                    if shrunk_before is not None and not every_point:
+                        x = x[shrunk_before.inside(x) | shrunk_now.inside(x)]
+                    placer.cover(x, cancel)   # called for every batch: its seeds count calls
+                    shrunk_now.update()
+                    self.report((i + 1) / len(plan), "placing records")
+                if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
+                    break
+                shrunk_before, shrunk_now = shrunk_now, _Shrunk(placer)
         finally:
             if ahead is not None:
                 ahead.shutdown(wait=True)
         self.t_place = time.perf_counter() - t0
         return placer.records()
-
-    def _sweeps(self, cancel, every_point, placer, plan, march, ahead, shrunk_now,
-                shrunk_before):
-        while True:
-            self.sweeps += 1
-            shrunk = placer.stats.shrunk_old
-            self.n_points = 0
-            for i, mb in ordered(len(plan), march, ahead, cancel):
-                self.n_points += len(mb.x)
-                x = mb.x
-                if shrunk_before is not None and not every_point:
-                    x = x[shrunk_before.inside(x) | shrunk_now.inside(x)]
-                placer.cover(x, cancel)   # called for every batch: its seeds count calls
-                shrunk_now.update()
-                self.report((i + 1) / len(plan), "placing records")
-            if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
-                break
-            shrunk_before, shrunk_now = shrunk_now, _Shrunk(placer)
 
     # ---- phase 2: render with the final caches (one index build, so a loaded
     # cache and a freshly placed one sum in the same order)
