@@ -320,6 +320,29 @@ def test_cancel_stops_placement():
         render(sc, fast(directions=256), cancel=cancel)
 
 
+def test_cancel_during_the_threaded_render_stops_it_and_its_threads(monkeypatch):
+    """Cancel once rendering has begun (its batches on two threads): the
+    render raises Cancelled within a batch or so, and no worker thread of
+    the session (batches, march, rays) outlives it."""
+    import threading
+    from volcache.core.integrators import cached
+    monkeypatch.setattr(cached, "PROGRESS_EVERY", 0.0)   # report every batch
+    sc = lamp_box()
+    seen = []
+
+    def progress(frac, phase):
+        seen.append((phase, frac))
+
+    def cancel():
+        return any(p == "rendering" and f > 0 for p, f in seen)
+    with pytest.raises(Cancelled):
+        render(sc, fast(threads=2, batch_pixels=16, spp=4), progress=progress, cancel=cancel)
+    done = [f for p, f in seen if p == "rendering"]
+    assert done and max(done) < 0.5, done   # stopped early, not at the end
+    left = [t.name for t in threading.enumerate() if t.name.startswith("volcache-")]
+    assert not left, left
+
+
 def test_scene_without_medium_is_the_path_tracer():
     sc = lamp_box()
     sc.medium, sc.boundary_vertices = None, np.zeros((0, 3, 3), np.float32)
