@@ -302,7 +302,7 @@ class _Tracer:
         return est, w
 
     def _cached_multiple(self, rng, acc, path, o, d, starts, ends, Lm, may, scatter, t_sc,
-                         first, eff, look=None, seg_w=None):
+                         first, eff, look, seg_w):
         """The cache renderer's multiple scattering along the tracer's
         in-medium segments (the light of surfaces' bounces that scatters in
         the fog, of which path tracing gives the noisiest part): with c(x)
@@ -312,13 +312,13 @@ class _Tracer:
         its path's scattering (terminal: only the emitters its continuation
         hits, which with the segment's NEE are single scattering, are still
         counted). Uncovered points stay path traced, so the sum is
-        ∫ T [c L_cache + (1 - c) L_path] ds. `look` (default `may`): the
+        ∫ T [c L_cache + (1 - c) L_path] ds. `look` (of `may`): the
         segments that look up, `seg_w` their weights (_thin_roulette).
         Returns `covered` (N,) bool: the scatter points (of `scatter` and
         `may`) the cache covers."""
         n = len(path)
         covered = np.zeros(n, bool)
-        k = np.nonzero(may if look is None else look)[0]
+        k = np.nonzero(look)[0]
         sig = float(np.mean(self.sigma_t))
         if len(k):
             L = Lm[k]
