@@ -29,12 +29,15 @@ For each scene:
    --pt-equal-time our path tracer given the same time (`time_budget`);
    with --curve T1,T2,... both at each of those times too (the error-time
    curves; `--methods none` runs only these);
-4. equal error: where each cache1 run's Combined RMSE falls on the
-   cache2-aniso runs' curve (log-log interpolation between the two runs that
-   bracket it; outside them the row says so), the records and seconds
-   cache2-aniso needs there and their ratios to cache1's (the paper's targets:
-   <= 0.6x records, <= 0.7x time), and the RMSE ratio of each cache2-aniso run
-   to Cycles at equal time (target <= 0.5);
+4. equal error: the records and seconds cache2-aniso needs to reach each
+   cache1 run's Combined RMSE, on the lower envelope of its runs (a run
+   counts only if no cheaper one has less error; log-log between the two
+   that bracket the RMSE, "at most" the cheapest when even it has less
+   error, nothing when none is as accurate), and their ratios to cache1's (the paper's targets:
+   <= 0.6x records, <= 0.7x time), the same on the volume light's RMSE (both
+   methods path-trace the surfaces alike, so their noise is a floor of
+   Combined's that neither cache can go below), and the RMSE ratio of each
+   cache2-aniso run to Cycles at equal time (target <= 0.5);
 5. with --readme, the tables (and 4.'s ratios) replace the block between
    README.md's bench_cache markers;
 6. with matplotlib (requirements-dev.txt), figures in docs/figures/:
@@ -181,15 +184,51 @@ def errors(img, ref, floor=0.0):
             float(np.sqrt(max(mse - floor * floor, 0.0))))
 
 
-def _interp_at(rmse, runs, field):
-    """`field` of the cache2-aniso curve at Combined RMSE `rmse` (log-log
-    between the two runs that bracket it), or None outside them."""
-    pts = sorted((r["errors"]["Combined"][3], r[field]) for r in runs)
+def _needs(rmse, runs, field, key="Combined"):
+    """What cache2-aniso needs (`field`: records or seconds) to reach RMSE
+    `rmse` of image `key`: on the lower envelope of its runs (each run kept
+    only if no run cheaper in `field` has less error), log-log between the
+    two envelope runs that bracket `rmse`. Returns (value, "") there,
+    (cheapest value, "at most ") when even the cheapest run has less error,
+    or (None, None) when no run is as accurate."""
+    pts, best = [], np.inf
+    for v, e in sorted((r[field], r["errors"][key][3]) for r in runs):
+        if e < best:
+            pts.append((e, v))
+            best = e
+    if not pts or rmse < pts[-1][0]:
+        return None, None
+    if rmse >= pts[0][0]:
+        return pts[0][1], "at most "
     for (e0, v0), (e1, v1) in zip(pts, pts[1:]):
-        if e0 <= rmse <= e1 and e1 > e0:
+        if e1 <= rmse <= e0:
             t = (np.log(rmse) - np.log(e0)) / (np.log(e1) - np.log(e0))
-            return float(np.exp((1 - t) * np.log(v0) + t * np.log(v1)))
-    return None
+            return float(np.exp((1 - t) * np.log(v0) + t * np.log(v1))), ""
+
+
+def equal_error(rows, aniso):
+    """What cache2-aniso needs to reach each cache1 row's RMSE (`_needs`):
+    printed, and stored in the cache1 rows as `equal_error` (Combined, the
+    target) and `equal_error_volume` (the volume light alone: both methods
+    path-trace the surfaces alike, so Combined has a floor of surface noise
+    that tight thresholds of either cache cannot go below)."""
+    for key, field in (("Combined", "equal_error"), ("Volume", "equal_error_volume")):
+        what = "RMSE" if key == "Combined" else "volume RMSE"
+        for r1 in (r for r in rows if r["method"] == "cache1"):
+            e1 = r1["errors"][key][3]
+            n2, how = _needs(e1, aniso, "records_total", key)
+            s2, how_s = _needs(e1, aniso, "seconds", key)
+            if n2 is None or s2 is None:
+                span = ", ".join(f"{r['errors'][key][3]:.2e}" for r in aniso)
+                print(f"  {_label(r1)} {what} {e1:.2e}: no cache2-aniso run is as accurate "
+                      f"({span})")
+                continue
+            r1[field] = dict(aniso_records=n2, aniso_seconds=s2, records_bound=how,
+                             seconds_bound=how_s, records_ratio=n2 / r1["records_total"],
+                             time_ratio=s2 / r1["seconds"])
+            print(f"  at {_label(r1)}'s {what} {e1:.2e}: cache2-aniso needs {how}{n2:.0f} "
+                  f"records ({n2 / r1['records_total']:.2f}x its {r1['records_total']}) and "
+                  f"{how_s}{s2:.0f} s ({s2 / r1['seconds']:.2f}x its {r1['seconds']:.0f} s)")
 
 
 def _label(row):
@@ -243,11 +282,13 @@ def markdown(rows, command):
                        f"{v[3]:.2e} |")
         notes = []
         for r in rs:
-            q = r.get("equal_error")
-            if q:
-                notes.append(f"at {_label(r)}'s RMSE cache2-aniso needs {q['aniso_records']:.0f} "
-                             f"records ({q['records_ratio']:.2f}x) and {q['aniso_seconds']:.0f} s "
-                             f"({q['time_ratio']:.2f}x)")
+            for field, what in (("equal_error", "RMSE"), ("equal_error_volume", "volume RMSE")):
+                q = r.get(field)
+                if q:
+                    notes.append(f"at {_label(r)}'s {what} cache2-aniso needs "
+                                 f"{q.get('records_bound', '')}{q['aniso_records']:.0f} records "
+                                 f"({q['records_ratio']:.2f}x) and {q.get('seconds_bound', '')}"
+                                 f"{q['aniso_seconds']:.0f} s ({q['time_ratio']:.2f}x)")
             if "rmse_ratio_to_cycles_equal_time" in r:
                 notes.append(f"{_label(r)}: {r['rmse_ratio_to_cycles_equal_time']:.2f}x the RMSE "
                              f"of Cycles at equal time")
@@ -382,8 +423,18 @@ def main(argv=None):
     args = ap.parse_args(argv)
     scale = args.scale or (1.0 if args.full else 0.25)
     if args.plot_json is not None:
-        rows = [r for p in args.plot_json for r in json.load(open(p))]
-        for name in dict.fromkeys(r["scene"] for r in rows):
+        rows = []
+        for p in args.plot_json:
+            rows_p = json.load(open(p))
+            rows += rows_p
+            for name in dict.fromkeys(r["scene"] for r in rows_p):   # within one run
+                mine = [r for r in rows_p if r["scene"] == name and "errors" in r]
+                aniso = [r for r in mine if r["method"] == "cache2-aniso"]
+                aniso = [r for r in aniso if r.get("max_ratio") == aniso[0].get("max_ratio")]
+                if aniso and any(r["method"] == "cache1" for r in mine):
+                    print(f"{pathlib.Path(p).name}, {name}: equal error")
+                    equal_error(mine, aniso)
+        for name in dict.fromkeys(r["scene"] for r in rows) if not args.no_figures else ():
             figures(name, [r for r in rows if r["scene"] == name], [])
         if args.readme:
             write_readme(markdown(rows, "bench/bench_cache.py " + " ".join(
@@ -510,19 +561,7 @@ def main(argv=None):
                  and r["max_ratio"] == args.max_ratio[0]]
         print(f"{name}: equal error and equal time (targets: records <= 0.6x, time <= 0.7x "
               f"of cache1 at its RMSE; RMSE <= 0.5x Cycles at equal time)")
-        for r1 in (r for r in scene_rows if r["method"] == "cache1"):
-            e1 = r1["errors"]["Combined"][3]
-            n2, s2 = _interp_at(e1, aniso, "records_total"), _interp_at(e1, aniso, "seconds")
-            if n2 is None:
-                span = ", ".join(f"{r['errors']['Combined'][3]:.2e}" for r in aniso)
-                print(f"  {_label(r1)} RMSE {e1:.2e}: outside the cache2-aniso runs' RMSEs ({span})")
-                continue
-            r1["equal_error"] = dict(aniso_records=n2, aniso_seconds=s2,
-                                     records_ratio=n2 / r1["records_total"],
-                                     time_ratio=s2 / r1["seconds"])
-            print(f"  at {_label(r1)}'s RMSE {e1:.2e}: cache2-aniso needs {n2:.0f} records "
-                  f"({n2 / r1['records_total']:.2f}x its {r1['records_total']}) and {s2:.0f} s "
-                  f"({s2 / r1['seconds']:.2f}x its {r1['seconds']:.0f} s)")
+        equal_error(scene_rows, aniso)
         for r2 in aniso:
             c = next((r for r in scene_rows if r["method"] == "cycles"
                       and r["equal_time_to"] == _label(r2)), None)

@@ -1,0 +1,62 @@
+"""bench/bench_cache.py's equal-error figures: what cache2-aniso needs to reach
+cache1's RMSE, read off the lower envelope of its runs (issue 4's targets are
+stated this way, so a wrong interpolation would misreport them)."""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_cache", ROOT / "bench" / "bench_cache.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(records, rmse, seconds=10.0):
+    return {"method": "cache2-aniso", "records_total": records, "seconds": seconds,
+            "errors": {"Combined": [0, 0, 1, rmse], "Volume": [0, 0, 1, rmse / 2]}}
+
+
+def test_interpolates_log_log_on_the_envelope_and_skips_dominated_runs(bench):
+    # records = 10 / rmse on the envelope: log-log interpolation is exact
+    runs = [_run(10 / e, e) for e in (0.02, 0.01, 0.005)]
+    # a run with more records than the 0.01 one and more error: dominated;
+    # bracketing with it (by records order) would give another answer
+    runs.append(_run(1500, 0.015))
+    value, how = bench._needs(0.007, runs, "records_total")
+    assert how == ""
+    assert value == pytest.approx(10 / 0.007, rel=1e-9)
+    value, _ = bench._needs(0.012, runs, "records_total")
+    assert value == pytest.approx(10 / 0.012, rel=1e-9)
+    # the volume key reads its own errors
+    value, _ = bench._needs(0.0035, runs, "records_total", key="Volume")
+    assert value == pytest.approx(5 / 0.0035, rel=1e-9)
+
+
+def test_bounds_outside_the_runs(bench):
+    runs = [_run(10 / e, e) for e in (0.02, 0.01)]
+    # even the cheapest run is more accurate: it needs at most that
+    assert bench._needs(0.05, runs, "records_total") == (500.0, "at most ")
+    # no run is as accurate: nothing to report
+    assert bench._needs(0.001, runs, "records_total") == (None, None)
+
+
+def test_equal_error_stores_ratios_in_the_cache1_rows(bench):
+    runs = [_run(10 / e, e, seconds=0.02 / e) for e in (0.02, 0.01)]
+    cache1 = {"method": "cache1", "eps": [0.5, 1.5], "records_total": 4000, "seconds": 4.0,
+              "errors": {"Combined": [0, 0, 1, 0.0125], "Volume": [0, 0, 1, 0.03]}}
+    bench.equal_error(runs + [cache1], runs)
+    q = cache1["equal_error"]
+    assert q["aniso_records"] == pytest.approx(800)
+    assert q["records_ratio"] == pytest.approx(0.2)
+    assert q["aniso_seconds"] == pytest.approx(1.6)
+    assert q["time_ratio"] == pytest.approx(0.4)
+    # volume 0.03 is above every run's (0.01, 0.005): at most the cheapest
+    assert cache1["equal_error_volume"]["records_bound"] == "at most "
+    assert cache1["equal_error_volume"]["aniso_records"] == pytest.approx(500)
