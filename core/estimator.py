@@ -44,9 +44,26 @@ Derivatives (biased, consistent; `proxy.py`):
   split among their vertices still in the medium, except cells where a ray
   ended well before the step (a depth jump: a silhouette), which take the
   patch form T·Ω_Δ(x). Stratum 0 (the ball of radius `near`) carries no
-  deviation. "naive" is the paper's fixed-vertex march proxy as is and
-  "patch-cv" the control variate with patch cells, kept for the comparisons.
+  deviation, and the medium's end points enter the derivatives no nearer
+  than `near` (the near floor, below). "naive" is the paper's fixed-vertex
+  march proxy as is and "patch-cv" the control variate with patch cells,
+  kept for the comparisons.
   docs/derivatives.md §2.3 derives why, §3.2 measures it.
+- the near floor: where the medium ends closer to x than `near` (x just
+  inside a container's wall), its end points are differentiated as if at
+  `near`, in the uniform part's h-triangles and in the patch cells. Their
+  triangles are a few grid cells wide at a distance δ that goes to 0 at
+  the wall, so the derivatives grew like 1/δ² from geometry the grid does
+  not resolve, while the deviation of the near ball is dropped anyway.
+  Measured on the patio 5 mm / 2 cm / 5 cm under the haze's top (256
+  directions, 8 seeds): the multiple cache's largest |λ| / L 285 / 20 / 5.0
+  without the floor, 6.0 / 4.8 / 3.4 with it; ∂L/∂z at 2 cm −0.042 → −0.027
+  against central differences of the value, −0.0003 ± 0.0032 (16 seeds,
+  h = 2 cm: the gradient there stays too steep, docs/cache.md §7.1). 90%
+  of the patio's multiple records sat within 9 cm of the top; at 400x300,
+  ε 0.5 / 1.5, 0.25 / 0.75 and 0.1 / 0.3 the multiple cache went from
+  162 / 134 / 213 records to 33 / 44 / 76, its RMSE from 2.75 / 3.38 /
+  2.18e-3 to 3.29 / 3.69 / 2.35e-3 (docs/cache.md §7.7).
 - delta lights: closed-form value, gradient and Hessian of the unoccluded
   σ_s/(4π) I(ω) T/d² (spot falloff included), times the shadow ray's
   visibility; their occlusion is not differentiated (docs/derivatives.md
@@ -552,6 +569,11 @@ class RecordEstimator:
         # x is the path's first scatter: nothing beyond it when it is terminal
         self.multiple_allowed = self.medium and not (1 > b.total or 1 > b.volume)
 
+    def near_radius(self):
+        """The radius of stratum 0, the near ball (scene units)."""
+        s = self.settings
+        return s.near if s.near is not None else 0.005 * self.diag
+
     # ------------------------------------------------------------------ public
     def close(self):
         """Release the ray caster's and the derivatives' worker threads."""
@@ -654,7 +676,7 @@ class RecordEstimator:
             if ext is None:
                 ext = np.linalg.norm(x0 - self.center, axis=1) + self.radius
                 ext = np.maximum(ext, 0.25 * self.diag)
-            near = s.near if s.near is not None else 0.005 * self.diag
+            near = self.near_radius()
             tk, mu = march_plan(rng, P, K, near, ext, self.sigma_ref, s.exp_share,
                                 truncate=self.geom.kind == "containers")
             m2 = m_end.reshape(P, N)
@@ -883,7 +905,8 @@ class RecordEstimator:
                     g_part = outs[1]
                 else:
                     fin = np.isfinite(m_end).reshape(P, N)
-                    tm = np.where(np.isfinite(m_end), m_end, self.far)
+                    tm = np.where(np.isfinite(m_end), np.maximum(m_end, self.near_radius()),
+                                  self.far)
                     (g_part,), n2 = proxy.end_triangles(rg, tm.reshape(P, N), [hlayer], ~fin,
                                                         stats=cstats)
                     stats["triangles"] += n2
@@ -1003,8 +1026,8 @@ class RecordEstimator:
             if g_part is None:
                 fin = np.isfinite(m2)
                 hlayer, hscale = self._h_layer(c, N)
-                outs, n1 = proxy.end_triangles(rg, np.where(fin, m2, self.far), [hlayer], ~fin,
-                                               stats=cstats)
+                tm = np.where(fin, np.maximum(m2, self.near_radius()), self.far)
+                outs, n1 = proxy.end_triangles(rg, tm, [hlayer], ~fin, stats=cstats)
                 g_part = hscale(outs[0])
                 ntri += n1
             _, g, h = g_part
@@ -1062,8 +1085,10 @@ class RecordEstimator:
             tv = tri[mj]                                                    # (Q, 3)
             fv = ((pk * K + kk) * N)[:, None] + tv                          # (Q, 3)
             lv = use.reshape(-1)[fv]                                        # (Q, 3)
-            # the cell's vertices: live ones at t_k, the others at their end
-            dist = np.where(lv, tk[pk, kk][:, None], m2[pk[:, None], tv])
+            # the cell's vertices: live ones at t_k, the others at their end,
+            # no nearer than the near ball (the module doc's near floor)
+            dist = np.where(lv, tk[pk, kk][:, None],
+                            np.maximum(m2[pk[:, None], tv], self.near_radius()))
             # the cell's source: mean over its live vertices; G at the
             # first live vertex (all live vertices lie at t_k). Slot by slot:
             # NumPy's reductions over a 3-long axis are slow

@@ -556,3 +556,53 @@ def test_values_match_a_brute_force_path_traced_estimate(bounces):
     err = np.sqrt(ref_err ** 2 + tot.var(0) / n_rec)
     assert (np.abs(tot.mean(0) - ref) < 4 * err).all(), (tot.mean(0), ref, err)
     assert (r.multiple.L.mean(0) > 0.3 * tot.mean(0)).all()      # multiple scattering matters here
+
+
+# --------------------------------------------------------------------------- the near floor
+
+def test_multiple_derivatives_stay_bounded_at_a_container_wall():
+    """A uniform source (c = 1, albedo 1) in a closed container: the multiple
+    cache's derivatives near the container's top face. Closer than the near
+    radius the medium's end points are differentiated as if at `near` (the
+    estimator's near floor), so from δ = near to near/20 the largest |λ| / L
+    grows 3.5x (measured, 32x64 directions); without the floor the exit
+    triangles at distance δ made it 30x (625 against 21). Ten near radii in,
+    where the floor does not act, the derivatives are the exact field's:
+    L = 1 − (1/4π) Σ_faces ∫ e^(−σr) dΩ (measured: ∂L/∂z 0.2%, H_zz 3%)."""
+    from volcache.tests.conftest import box_triangles
+    sigma = 0.5
+    sc = Scene(camera=CAM, width=8, height=8, surface_vertices=np.zeros((0, 3, 3)),
+               surface_material=np.zeros(0, np.int32), material_albedo=[[0.0] * 3],
+               material_emission=[[0, 0, 0]],
+               medium=Medium([sigma] * 3, [0, 0, 0], fills_world=False),
+               boundary_vertices=box_triangles((-1, -1, -1), (1, 1, 1)), lights=[],
+               bounces=Bounces())
+    faces = []
+    for ax in range(3):
+        for sgn in (-1, 1):
+            o = [i for i in range(3) if i != ax]
+            f = np.zeros((4, 3))
+            f[:, ax] = sgn
+            f[:, o[0]] = [-1, 1, 1, -1]
+            f[:, o[1]] = [-1, -1, 1, 1]
+            faces.append(f)
+
+    def exact(x):
+        return 1 - sum(reach_integral(x, f, sigma) for f in faces) / (4 * np.pi)
+    est = RecordEstimator(sc, EstimatorSettings(directions=(32, 64), steps=8))
+    near = est.near_radius()
+    one = lambda y: np.ones((len(y), 3))
+
+    def at(frac):
+        x = np.array([0.1, 0.2, 1 - frac * near])
+        _, (L, g, h, _), _ = averaged(est, x[None], 4, seed=0, source=one)
+        return x, L[0], g[0], h[0]
+    worst = {}
+    for frac in (1.0, 0.05):
+        _, L, _, h = at(frac)
+        worst[frac] = np.abs(np.linalg.eigvalsh(h)).max() / L
+    assert worst[0.05] < 5 * worst[1.0], worst
+    x, L, g, h = at(10.0)
+    G, H = fd(exact, x)
+    assert abs(g[2] - G[2]) < 0.02 * abs(G[2]), (g, G)
+    assert abs(h[2, 2] - H[2, 2]) < 0.1 * abs(H[2, 2]), (h, H)
