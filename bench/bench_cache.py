@@ -33,11 +33,12 @@ For each scene:
    cache1 run's Combined RMSE, on the lower envelope of its runs (a run
    counts only if no cheaper one has less error; log-log between the two
    that bracket the RMSE, "at most" the cheapest when even it has less
-   error, nothing when none is as accurate), and their ratios to cache1's (the paper's targets:
-   <= 0.6x records, <= 0.7x time), the same on the volume light's RMSE (both
-   methods path-trace the surfaces alike, so their noise is a floor of
-   Combined's that neither cache can go below), and the RMSE ratio of each
-   cache2-aniso run to Cycles at equal time (target <= 0.5);
+   error, nothing when none is as accurate), and their ratios to cache1's
+   (the paper's targets: <= 0.6x records, <= 0.7x time); the same on the
+   volume light's RMSE (both methods path-trace the surfaces alike, so
+   their noise is a floor of Combined's that neither cache can go below);
+   and the RMSE ratio of each cache2-aniso run to Cycles at equal time
+   (target <= 0.5);
 5. with --readme, the tables (and 4.'s ratios) replace the block between
    README.md's bench_cache markers;
 6. with matplotlib (requirements-dev.txt), figures in docs/figures/:

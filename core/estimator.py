@@ -53,8 +53,8 @@ Derivatives (biased, consistent; `proxy.py`):
   inside a container's wall), its end points are differentiated as if at
   `near`, in the uniform part's h-triangles and in the patch cells. Their
   triangles are a few grid cells wide at a distance δ that goes to 0 at
-  the wall, so the derivatives grew like 1/δ² from geometry the grid does
-  not resolve, while the deviation of the near ball is dropped anyway.
+  the wall, so the derivatives grew faster than 1/δ from geometry the grid
+  does not resolve, while the deviation of the near ball is dropped anyway.
   Measured on the patio 5 mm / 2 cm / 5 cm under the haze's top (256
   directions, 8 seeds): the multiple cache's largest |λ| / L 285 / 20 / 5.0
   without the floor, 6.0 / 4.8 / 3.4 with it; ∂L/∂z at 2 cm −0.042 → −0.027
@@ -574,6 +574,12 @@ class RecordEstimator:
         s = self.settings
         return s.near if s.near is not None else 0.005 * self.diag
 
+    def _medium_ends(self, m_end):
+        """The medium's end distances as the uniform part's h-triangles see
+        them: no nearer than the near ball (the module doc's near floor),
+        escaped rays (inf) at the far distance."""
+        return np.where(np.isfinite(m_end), np.maximum(m_end, self.near_radius()), self.far)
+
     # ------------------------------------------------------------------ public
     def close(self):
         """Release the ray caster's and the derivatives' worker threads."""
@@ -905,8 +911,7 @@ class RecordEstimator:
                     g_part = outs[1]
                 else:
                     fin = np.isfinite(m_end).reshape(P, N)
-                    tm = np.where(np.isfinite(m_end), np.maximum(m_end, self.near_radius()),
-                                  self.far)
+                    tm = self._medium_ends(m_end)
                     (g_part,), n2 = proxy.end_triangles(rg, tm.reshape(P, N), [hlayer], ~fin,
                                                         stats=cstats)
                     stats["triangles"] += n2
@@ -1026,8 +1031,8 @@ class RecordEstimator:
             if g_part is None:
                 fin = np.isfinite(m2)
                 hlayer, hscale = self._h_layer(c, N)
-                tm = np.where(fin, np.maximum(m2, self.near_radius()), self.far)
-                outs, n1 = proxy.end_triangles(rg, tm, [hlayer], ~fin, stats=cstats)
+                outs, n1 = proxy.end_triangles(rg, self._medium_ends(m2), [hlayer], ~fin,
+                                               stats=cstats)
                 g_part = hscale(outs[0])
                 ntri += n1
             _, g, h = g_part
