@@ -656,7 +656,7 @@ class _Session:
         out.span = (lo, hi)
         out.cov_sum, out.cov_cnt = np.zeros((hi - lo, 3)), np.zeros((hi - lo, 2))
         out.lookups = {k: 0 for k in CACHES}
-        out.uncovered = out.direct_rays = 0
+        out.uncovered = out.direct_rays = out.tail_rays = 0
         acc = PathAccumulator(N)
         if len(mb.x):
             # the multiple cache is smooth: it is looked up at every
@@ -670,8 +670,7 @@ class _Session:
                 L, ws, ok = caches[k].lookup(pts)
                 out.lookups[k] += len(pts)
                 val = (mb.w if idx is None else mb.w[idx]) * L * wk
-                for c in range(3):
-                    acc.values[li, :, c] += np.bincount(ray, weights=val[:, c], minlength=N)
+                _add_to(acc.values[li:li + 1], ray, val[None])
                 px = mb.pixel[ray] - lo
                 bad = (~ok).astype(float)
                 out.uncovered += int(bad.sum())
@@ -684,7 +683,6 @@ class _Session:
         # the rest of each camera path: the path tracer from t_tail on
         rng = np.random.default_rng([seed, pass_i, b_i, 0x7AC3])
         K = max(1, int(settings.surface_paths))
-        out.tail_rays = 0
         if K == 1:
             self._tails(pass_i, np.arange(N), mb.pixel, mb.sample, m, mb.o, mb.d, mb.tmax,
                         mb.t_tail, mb.traced, mb.T_tail, acc, tracer, rng, cancel, 1)
