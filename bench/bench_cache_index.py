@@ -1,6 +1,7 @@
 """Cache index benchmark: a million point queries against ~20k anisotropic
 records: the adaptive hashed grid (default, at three entry budgets) vs the
-multi-level grid (a hashed octree) vs brute force.
+multi-level grid (a hashed octree) vs brute force; and placement's
+covered-or-not question with the coverage grid against the weight sum.
 A script, not a test: prints figures (the report and core/cache_index.py
 quote them).
 
@@ -146,6 +147,18 @@ def main():
     (t_c, _), _ = timed(lambda: idx.coverage(pts), repeat=2)
     (t_w, _), _ = timed(lambda: idx.coverage(pts, weighted=True), repeat=2)
     print(f"default index: coverage count {a.queries / t_c:,.0f} q/s, weighted {a.queries / t_w:,.0f} q/s")
+    # placement's question, covered or not: with the coverage grid (cells wholly
+    # inside a region answer without testing records) against the weight sum
+    (t_g, _), gidx = timed(lambda: _build(dict(grid_bounds=(np.zeros(3), np.ones(3))), pos, axes, radii,
+                                          a.batches), repeat=1)
+    (t_cv, _), cv = timed(lambda: gidx.covered(pts), repeat=2)
+    (t_cr, _), _ = timed(lambda: gidx.covered(rays), repeat=2)
+    same = np.array_equal(cv, idx.coverage(pts, weighted=True) > 0)
+    print(f"covered with the coverage grid ({gidx._grid.nbytes / 2**20:.0f} MB, index + grid built in "
+          f"{a.batches} batches in {t_g:.2f} s): uniform {a.queries / t_cv:,.0f} q/s "
+          f"({t_w / t_cv:.1f}x the weighted coverage), rays {len(rays) / t_cr:,.0f} q/s; "
+          f"{gidx._grid.full(pts).mean():.1%} of points answered by the grid"
+          + ("" if same else "  MISMATCH vs the weighted coverage"))
     # the whole lookup the renderer does: query + first-order extrapolation + weights
     n = len(pos)
     rec = Records(position=pos, L=rng.random((n, 3)) + 0.5, grad=rng.normal(size=(n, 3, 3)),

@@ -43,6 +43,10 @@ Measured with bench/bench_cache_index.py (20k records with radii 0.00087 ..
                    candidates it saves.
   RadianceCache.lookup (query + extrapolation + weights): 0.9M points/s
   uniform, 1.5M points/s along rays.
+  covered (placement's question: inside any region?) with `grid_bounds`:
+                   9.9M q/s uniform, 7.1M/s along rays, 7x the weight sum;
+                   94% of the points answered by the coverage grid
+                   (core/coverage_grid.py, 16 MB) without testing records.
 
 Everything is vectorised over points, records and entries; the Python loops
 are over chunks of 8192 points (which keeps the temporaries in cache), levels
@@ -54,6 +58,8 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+
+from .coverage_grid import CoverageGrid
 
 _BITS = 19                      # cell coordinate bits per axis in a key
 _MASK = (1 << _BITS) - 1
@@ -156,6 +162,7 @@ class CacheIndex:
 
     index = CacheIndex(); ids = index.add(records)   # or add(position, axes, radii)
     point_idx, record_idx = index.query(points)      # every covering pair, exact
+    inside = index.covered(points)                   # any region with weight > 0
     count = index.coverage(points)                   # or weighted=True: sum of weights
 
     Record ids are insertion order (0, 1, ... across batches), matching
@@ -173,6 +180,8 @@ class CacheIndex:
       geometric mean of its radii, c = `cells_per_radius`. One lookup per level
       per point; bench/bench_cache_index.py measures it slower and larger.
     - `cell_exponent` fixes a single grid's h = 2^cell_exponent (benchmarks).
+    - `grid_bounds` (lo, hi): also keep a `CoverageGrid` over that box, so
+      that `covered` answers points in cells wholly inside a region at once.
 
     `add` either inserts the whole batch or, on an error, leaves the index as
     it was. `stats` accumulates queries, candidates tested, pairs found,
@@ -180,7 +189,7 @@ class CacheIndex:
     """
 
     def __init__(self, mode="grid", entries_per_record=48.0, cells_per_radius=1.0,
-                 cell_exponent=None, chunk=1 << 13):
+                 cell_exponent=None, chunk=1 << 13, grid_bounds=None):
         if mode not in ("grid", "levels"):
             raise ValueError(f"CacheIndex mode {mode!r}: use 'grid' or 'levels'")
         if not (entries_per_record > 0 and cells_per_radius > 0):
@@ -205,6 +214,8 @@ class CacheIndex:
         self._max_ratio = 1.0
         self.stats = {"queries": 0, "candidates": 0, "pairs": 0, "rechecked": 0, "rebuilds": 0}
         self._stats_lock = threading.Lock()   # queries may run on several threads at once
+        # `covered` answers most points from cells wholly inside a region
+        self._grid = None if grid_bounds is None else CoverageGrid(*grid_bounds)
         self._clear_entries()
 
     def _clear_entries(self):
@@ -267,11 +278,18 @@ class CacheIndex:
         if n == 0:
             return ids
         state = dict(self.__dict__, _range=dict(self._range), stats=dict(self.stats))  # arrays: replaced, never mutated
+        marking = False
         try:
-            return self._add(position, axes, radii, first, ids)
+            self._add(position, axes, radii, first, ids)
+            if self._grid is not None:
+                marking = True
+                self._grid.add(position, axes, radii)
+            return ids
         except BaseException:
             self.__dict__.clear()
             self.__dict__.update(state)
+            if marking:          # its counts may be half updated: answer without it
+                self._grid = None
             raise
 
     def _add(self, position, axes, radii, first, ids):
@@ -425,6 +443,9 @@ class CacheIndex:
             return
         if not ((radii > 0).all() and (radii <= self._radii[ids] * (1 + 1e-12)).all()):
             raise ValueError("CacheIndex.shrink: radii must be > 0 and no larger than before")
+        if self._grid is not None:
+            self._grid.remove(self._pos[:, ids].T, self._axes[ids], self._radii[ids])
+            self._grid.add(self._pos[:, ids].T, self._axes[ids], radii)
         self._radii = self._radii.copy()   # arrays are replaced, never mutated (see add)
         self._radii[ids] = radii
         self._m64 = self._m64.copy()
@@ -533,6 +554,25 @@ class CacheIndex:
             self.stats["rechecked"] += len(band)
             self.stats["pairs"] += len(qi)
         return qi + offset, ri, d2
+
+    def covered(self, points):
+        """Per point: inside some record's region with a positive weight
+        (d^2 < 1 as `query` returns it), the same answer as `coverage(...) > 0`.
+        With `grid_bounds`, points in a cell some region holds whole
+        (`coverage_grid`) are answered without testing records."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        out = np.zeros(len(points), bool)
+        if not len(self) or not len(points):
+            return out
+        rest = np.arange(len(points))
+        if self._grid is not None:
+            out = self._grid.full(points)
+            rest = np.flatnonzero(~out)
+        for s in range(0, len(rest), self.chunk):
+            r = rest[s:s + self.chunk]
+            qi, _, d2 = self._query_chunk(points[r], 0)
+            out[r[qi[d2 < np.float32(1.0)]]] = True
+        return out
 
     def coverage(self, points, weighted=False):
         """Per point: the number of covering records, or with weighted=True the

@@ -123,7 +123,8 @@ class RadianceCache:
 
     cache = RadianceCache(); cache.add(batch)          # a Records batch
     L, wsum, covered = cache.lookup(points)
-    cache.coverage(points)                             # weight sums (placement)
+    cache.coverage(points)                             # weight sums
+    cache.covered(points)                              # weight sum > 0 (placement)
 
     With `pool` (a concurrent.futures executor), lookups and coverage
     queries of many points are split among its threads: NumPy releases the
@@ -176,6 +177,10 @@ class RadianceCache:
             self._cols = _Columns(self.records)
         return self._split(lambda p: interpolate(self.records, self.index, p, self.weight_kind,
                                                  _cols=self._cols), points)
+
+    def covered(self, points):
+        """Per point: some record has a positive weight there (`CacheIndex.covered`)."""
+        return self._split(self.index.covered, points)
 
     def coverage(self, points):
         """Sum of this cache's interpolation weights at each point (0 = uncovered)."""

@@ -634,8 +634,10 @@ class Placer:
         """The RadianceCache (records + index) of cache k, built on first use
         and then kept in step: new records are added, shrunk ones shrunk."""
         if self._rc[k] is None:
+            # every march point asks it whether it is covered: the coverage
+            # grid over the scene answers most of them (core/coverage_grid.py)
             self._rc[k] = RadianceCache(self.rec[k], weight_kind=self.params.weight_kind,
-                                        pool=self.pool)
+                                        pool=self.pool, grid_bounds=self.scene.bounds())
         return self._rc[k]
 
     def _floor(self, which, new_L):
@@ -662,13 +664,13 @@ class Placer:
                     getattr(cache, name)[lo:hi] = getattr(part, name)
         return single, multiple
 
-    def _coverage(self, pts, cache):
+    def _uncovered(self, pts, cache):
+        """Per point: no record of `cache` has a positive weight there."""
         t = time.perf_counter()
-        out = np.zeros(len(pts))
+        out = np.ones(len(pts), bool)
         if len(cache):
-            # in chunks: the index returns every (point, record) pair at once
             for lo in range(0, len(pts), COVERAGE_CHUNK):
-                out[lo:lo + COVERAGE_CHUNK] = cache.coverage(pts[lo:lo + COVERAGE_CHUNK])
+                out[lo:lo + COVERAGE_CHUNK] = ~cache.covered(pts[lo:lo + COVERAGE_CHUNK])
         self.stats.coverage_queries += len(pts)
         self.stats.time_coverage += time.perf_counter() - t
         return out
@@ -703,7 +705,7 @@ class Placer:
             return added
         pend, scale = {}, {}
         for k in self.active:
-            pend[k] = np.nonzero(self._coverage(x, self.cache(k)) <= 0)[0]
+            pend[k] = np.nonzero(self._uncovered(x, self.cache(k)))[0]
             scale[k] = np.zeros(len(x), np.int64)      # ladder rung per point
         never = {k: np.zeros(len(x), bool) for k in self.active}
         rnd = 0
@@ -794,12 +796,11 @@ class Placer:
                 if old_shrunk:
                     was = CacheIndex()
                     was.add(shrunk)
-                    cand = np.union1d(p, was.query(x)[0])
-                    still = cand[self._coverage(x[cand], self.cache(k)) <= 0]
+                    cand = np.union1d(p, np.flatnonzero(was.covered(x)))
+                    still = cand[self._uncovered(x[cand], self.cache(k))]
                 elif len(rec):
-                    c = self._coverage(x[p], RadianceCache(rec, weight_kind=self.params.weight_kind,
-                                                           pool=self.pool))
-                    still = p[c <= 0]
+                    still = p[self._uncovered(x[p], RadianceCache(
+                        rec, weight_kind=self.params.weight_kind, pool=self.pool))]
                 else:
                     still = p
                 pend[k] = still[~never[k][still]]

@@ -434,7 +434,8 @@ def test_later_sweeps_offer_only_points_of_shrunk_regions():
     assert q_f < q_r
 
 
-def test_shrunk_regions_are_the_regions_before_shrinking():
+@pytest.mark.parametrize("bounds", [None, (np.full(3, -1.5), np.full(3, 1.5))])
+def test_shrunk_regions_are_the_regions_before_shrinking(bounds):
     """cached._Shrunk remembers each shrunk record's region as it was when
     first seen (for records made later: after the call that made them), and
     `inside` is exactly the union of those regions (brute force)."""
@@ -451,7 +452,7 @@ def test_shrunk_regions_are_the_regions_before_shrinking():
 
     placer = SimpleNamespace(rec={k: recs(20) for k in CACHES},
                              stats=SimpleNamespace(shrunk_old=0))
-    sh = _Shrunk(placer)
+    sh = _Shrunk(placer, bounds=bounds)
     old = {k: placer.rec[k].radii.copy() for k in CACHES}
     # a call appends records to "single"; a later one shrinks old and new ones
     placer.rec["single"] = placer.rec["single"].append(recs(10))
@@ -473,6 +474,8 @@ def test_shrunk_regions_are_the_regions_before_shrinking():
         want[pi] = True
     assert want.sum() > 20
     np.testing.assert_array_equal(sh.inside(x), want)
+    if bounds is not None:   # the coverage grids took part
+        assert any(idx._grid.full(x).any() for idx in sh.index.values())
 
 
 def test_batches_on_threads_give_the_same_image(monkeypatch):
@@ -505,8 +508,8 @@ class _FlatCache:
         n = len(x)
         return np.tile(self.kappa, (n, 1)), np.ones(n), np.ones(n, bool)
 
-    def coverage(self, x):
-        return np.ones(len(x))
+    def covered(self, x):
+        return np.ones(len(x), bool)
 
 
 def _trace(scene, cache, n, seed, o=None, d=None, thin_q=None, counts=None):

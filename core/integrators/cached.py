@@ -97,7 +97,7 @@ import numpy as np
 from ..batches import ordered
 from ..errors import SceneError
 from ..film import Film, PathAccumulator, PreviewThrottle
-from ..interpolation import RadianceCache
+from ..interpolation import SPLIT, RadianceCache
 from ..placement import CACHES, Placer, resolve_params
 from ..render import RenderResult
 from ..sampling import PixelStrata, dot, pixel_offsets
@@ -414,8 +414,11 @@ class _Shrunk:
     shrank since this object was made (radii only ever shrink, so the first
     radii seen bound every later region of a record)."""
 
-    def __init__(self, placer):
+    def __init__(self, placer, bounds=None, pool=None):
+        """bounds: the box of the coverage grids that answer `inside` for
+        most points (core/coverage_grid.py); pool: threads to split it on."""
         self.placer = placer
+        self.bounds, self.pool = bounds, pool
         self.radii = {k: placer.rec[k].radii.copy() for k in CACHES}
         self.seen = {k: np.zeros(len(placer.rec[k]), bool) for k in CACHES}
         self.n_shrunk = placer.stats.shrunk_old
@@ -435,17 +438,23 @@ class _Shrunk:
                 new = np.nonzero(~self.seen[k] & (rec.radii[:n] < r0).any(axis=1))[0]
                 if len(new):
                     self.seen[k][new] = True
-                    self.index.setdefault(k, CacheIndex()).add(rec.position[new],
-                                                               rec.axes[new], r0[new])
+                    if k not in self.index:
+                        self.index[k] = CacheIndex(grid_bounds=self.bounds)
+                    self.index[k].add(rec.position[new], rec.axes[new], r0[new])
             if len(rec) > n:
                 self.radii[k] = np.concatenate([r0, rec.radii[n:]])
                 self.seen[k] = np.concatenate([self.seen[k], np.zeros(len(rec) - n, bool)])
 
     def inside(self, x):
         out = np.zeros(len(x), bool)
+        pool = self.pool
         for idx in self.index.values():
-            pi, _ = idx.query(x)
-            out[pi] = True
+            if pool is None or len(x) < 2 * SPLIT:
+                out |= idx.covered(x)
+            else:
+                parts = np.array_split(np.arange(len(x)), pool._max_workers)
+                for part, c in zip(parts, pool.map(lambda p: idx.covered(x[p]), parts)):
+                    out[part] |= c
         return out
 
 
@@ -549,7 +558,8 @@ class _Session:
         t0 = time.perf_counter()
         placer, plan = self.placer, self.plan
         self.report(0.0, "placing records")
-        shrunk_now = _Shrunk(placer)
+        shrunk_args = (placer, placer.scene.bounds(), placer.pool)
+        shrunk_now = _Shrunk(*shrunk_args)
         shrunk_before = None
         # the next batch's camera rays and march points are made on a thread
         # of their own while this one's are covered
@@ -573,7 +583,7 @@ class _Session:
                     self.report((i + 1) / len(plan), "placing records")
                 if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
                     break
-                shrunk_before, shrunk_now = shrunk_now, _Shrunk(placer)
+                shrunk_before, shrunk_now = shrunk_now, _Shrunk(*shrunk_args)
         finally:
             if ahead is not None:
                 ahead.shutdown(wait=True)

@@ -343,7 +343,7 @@ class _Tracer:
         sc = np.nonzero(scatter & may)[0]
         if len(sc):
             x = rows(o, sc) + scale_rows(rows(d, sc), t_sc[sc])
-            covered[sc] = self.multiple_cache.coverage(x) > 0   # weights only, no values
+            covered[sc] = self.multiple_cache.covered(x)   # weights only, no values
             self.cache_lookups += len(x)
         return covered
 
