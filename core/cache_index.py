@@ -182,6 +182,10 @@ class CacheIndex:
     - `cell_exponent` fixes a single grid's h = 2^cell_exponent (benchmarks).
     - `grid_bounds` (lo, hi): also keep a `CoverageGrid` over that box, so
       that `covered` answers points in cells wholly inside a region at once.
+    - `min_entries`: a floor under the entry budget. A cache of a few hundred
+      large records then gets cells finer than its radii (the render's
+      lookups: patio's multiple cache 35 -> 22 candidates for 14 pairs per
+      point; building 2^18 entries takes ~0.3 s).
 
     `add` either inserts the whole batch or, on an error, leaves the index as
     it was. `stats` accumulates queries, candidates tested, pairs found,
@@ -189,7 +193,7 @@ class CacheIndex:
     """
 
     def __init__(self, mode="grid", entries_per_record=48.0, cells_per_radius=1.0,
-                 cell_exponent=None, chunk=1 << 13, grid_bounds=None):
+                 cell_exponent=None, chunk=1 << 13, grid_bounds=None, min_entries=0):
         if mode not in ("grid", "levels"):
             raise ValueError(f"CacheIndex mode {mode!r}: use 'grid' or 'levels'")
         if not (entries_per_record > 0 and cells_per_radius > 0):
@@ -198,6 +202,7 @@ class CacheIndex:
         self.entries_per_record = float(entries_per_record)
         self.cells_per_radius = float(cells_per_radius)
         self.cell_exponent = cell_exponent
+        self.min_entries = float(min_entries)
         self.chunk = int(chunk)
         self._grid_k = None                             # current level in "grid" mode
         # level k has cells of 2^(k / steps): quarter octaves let "grid" mode meet
@@ -335,7 +340,7 @@ class CacheIndex:
         current k stays while it holds at most 2x the budget and a finer grid
         would not fit in half of it."""
         radii = self._radii
-        budget = self.entries_per_record * len(self)
+        budget = max(self.entries_per_record * len(self), self.min_entries)
         est = lambda k: np.maximum(4 * np.pi / 3 * np.prod(radii / 2.0 ** (k / self._steps) + 0.7, axis=1),
                                    1).sum()
         k = self._grid_k

@@ -84,11 +84,13 @@ def extrapolate(records, point_idx, record_idx, points, _cols=None):
     return out
 
 
-def interpolate(records, index, points, weight_kind="smooth", chunk=1 << 16, _cols=None):
+def interpolate(records, index, points, weight_kind="smooth", chunk=1 << 12, _cols=None):
     """Interpolated radiance at `points` (M,3) from `records` (a Records) and
     `index` (a CacheIndex holding the same records in the same order).
 
     Returns (L (M,3), weight_sum (M,), covered (M,) bool); L = 0 where not covered.
+    Chunks of 4,096 points keep each chunk's pairs (tens of thousands) in
+    the CPU's cache: patio's render lookups ran 1.2x faster than at 65,536.
     """
     if len(index) != len(records):
         raise ValueError(f"the index holds {len(index)} records but the cache has {len(records)}: "

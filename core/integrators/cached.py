@@ -108,6 +108,7 @@ STEP_OPTICAL = 0.25        # ... and at most 0.25 mean free paths
 MAX_POINTS_PER_BATCH = 1 << 20
 MULTIPLE_EVERY = 4         # the multiple cache is looked up at every 4th march step
 MAX_SWEEPS = 4             # placement passes over the render's rays (see phase 1)
+RENDER_MIN_ENTRIES = 1 << 18  # render caches' index: finer cells, fewer candidates per pair (docs/cache.md §4)
 TAIL_OFFSETS = 8.0         # t_tail = t_hit - 8 ray offsets / max(|cos|, MIN_TAIL_COS)
 MIN_TAIL_COS = 0.05
 THIN_Q = 0.05              # tracer segments with 1 - e^-τ below this: roulette (_Tracer._thin_roulette)
@@ -598,7 +599,8 @@ class _Session:
         records = self.placer.records()
         # batches run on the session's threads (each lookup then on its own
         # batch's thread: a worker must not wait on the pool it runs on)
-        caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind)
+        caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind,
+                                   min_entries=RENDER_MIN_ENTRIES)
                   for k in CACHES}
         for c in caches.values():
             c.lookup(np.zeros((0, 3)))   # its columns, built once before threads share it
