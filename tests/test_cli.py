@@ -381,3 +381,59 @@ def test_info_and_render_read_a_blend_and_stdout_stays_clean(tmp_path, bpy_empty
     assert r.stdout == ""  # quiet, and Blender's chatter went to stderr
     assert exr.read_exr(tmp_path / "s.exr")["Combined"].shape == (16, 24, 4)
     assert (tmp_path / "s.png").exists()
+
+
+def test_scene_and_view_layer_choose_what_is_exported(tmp_path, bpy_empty):
+    """--scene and --view-layer pick a .blend's scene and view layer (what
+    Blender's -S and the Render properties' view layer pick), and a name the
+    file does not have is a clear error that lists the names it has."""
+    bpy = bpy_empty
+    a = bpy.context.scene
+    a.name = "Front"
+
+    def setup(sc, n_planes):
+        sc.render.resolution_x, sc.render.resolution_y, sc.render.resolution_percentage = 8, 6, 100
+        cam = bpy.data.objects.new(f"cam {sc.name}", bpy.data.cameras.new("cam"))
+        cam.location, cam.rotation_euler = (0, -4, 1), (1.4, 0, 0)
+        sc.collection.objects.link(cam)
+        sc.camera = cam
+        sc.collection.objects.link(bpy.data.objects.new(f"lamp {sc.name}",
+                                                        bpy.data.lights.new("lamp", "POINT")))
+        planes = bpy.data.collections.new(f"planes {sc.name}")
+        sc.collection.children.link(planes)
+        for i in range(n_planes):
+            mesh = bpy.data.meshes.new("plane")
+            mesh.from_pydata([(-1, -1, i), (1, -1, i), (1, 1, i), (-1, 1, i)], [], [(0, 1, 2, 3)])
+            planes.objects.link(bpy.data.objects.new(f"plane {i}", mesh))
+        return planes
+
+    planes = setup(a, 1)
+    bare = a.view_layers.new("Bare")
+    bare.layer_collection.children[planes.name].exclude = True
+    setup(bpy.data.scenes.new("Back"), 3)
+    path = tmp_path / "two.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+
+    def triangles(*opts):
+        r = run("info", path, "--json", *opts)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)["triangles"]["surfaces"]
+
+    assert triangles() == 2                       # the active scene and view layer
+    assert triangles("--view-layer", "Bare") == 0
+    assert triangles("--scene", "Back") == 6
+    assert triangles("--scene", "Back", "--view-layer", "ViewLayer") == 6
+
+    r = run("render", path, "-o", tmp_path / "bare.exr", "--view-layer", "Bare", "--spp", "1",
+            "--threads", "1", "-q", "--no-png")
+    assert r.returncode == 0, r.stderr
+    assert exr.read_exr(tmp_path / "bare.exr", view_layer="Bare")["Combined"].shape == (6, 8, 4)
+
+    before = files(tmp_path)
+    for opts, message in ((["--scene", "Side"], "has no scene 'Side' (its scenes: 'Back', 'Front')"),
+                          (["--view-layer", "Top"], "scene 'Front' has no view layer 'Top' "
+                                                    "(its view layers: 'ViewLayer', 'Bare')")):
+        r = run("render", path, "-o", tmp_path / "x.exr", *opts)
+        assert r.returncode == 2 and message in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+    assert files(tmp_path) == before

@@ -89,10 +89,39 @@ def use_render_settings(bpy, scene=None, view_layer=None):
             pass
 
 
-def load_blend(path):
-    """The core Scene of the .blend at `path` (its active scene and view
-    layer, with render settings). Raises SceneError for a missing file,
-    something that is not a .blend, or what the export does not support."""
+def _names(coll):
+    return ", ".join(f"'{x.name}'" for x in coll) or "none"
+
+
+def _choose(bpy, path, scene_name, view_layer_name):
+    """Make the named scene and view layer the context's (the window's, which
+    the bpy module has even in the background), as Blender's `-S` does for
+    scenes. None keeps the file's active one."""
+    win = bpy.context.window
+    for what, name, attr in (("scene", scene_name, "scene"),
+                             ("view layer", view_layer_name, "view_layer")):
+        if name is None:
+            continue
+        if attr == "scene":
+            owner, coll = f"'{path}'", bpy.data.scenes
+        else:
+            owner, coll = f"scene '{bpy.context.scene.name}'", bpy.context.scene.view_layers
+        item = coll.get(name)
+        if item is None:
+            raise SceneError(f"{owner} has no {what} '{name}' (its {what}s: {_names(coll)})")
+        if item != getattr(bpy.context, attr):
+            if win is None:
+                raise SceneError(f"cannot switch to {what} '{name}' without a Blender window; "
+                                 f"make it the active {what} and save the file")
+            setattr(win, attr, item)
+
+
+def load_blend(path, scene=None, view_layer=None):
+    """The core Scene of the .blend at `path`: of its scene named `scene` and
+    that scene's view layer named `view_layer` (None: the active ones), with
+    render settings. Raises SceneError for a missing file, something that is
+    not a .blend, a scene or view layer it does not have, or what the export
+    does not support."""
     path = os.path.abspath(os.fspath(path))
     _check_path(path)
     import bpy
@@ -103,6 +132,7 @@ def load_blend(path):
         raise SceneError(f"Blender could not open '{path}': {str(e).strip()}") from None
     from .export import export_scene
 
+    _choose(bpy, path, scene, view_layer)
     use_render_settings(bpy)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     depsgraph.update()

@@ -60,6 +60,16 @@ class _Parser(argparse.ArgumentParser):
         raise _BadInput(f"{self.prog}: error: {message}")
 
 
+def add_blend_choice(p):
+    """--scene and --view-layer: which of a .blend's scenes and view layers to
+    export (the file's active ones by default)."""
+    p.add_argument("--scene", dest="scene_name", metavar="NAME", default=None,
+                   help="the .blend's scene to use (default: its active scene)")
+    p.add_argument("--view-layer", dest="view_layer", metavar="NAME", default=None,
+                   help="that scene's view layer to use (default: its active view layer); "
+                        "the EXR's layers are then named NAME.Combined, ...")
+
+
 def build_parser():
     d = core_render.RenderSettings()
     p = _Parser(prog="python -m volcache",
@@ -79,6 +89,7 @@ def build_parser():
     r.add_argument("scene", metavar="SCENE", help="a .blend file or a VolCache scene (.npz)")
     r.add_argument("-o", "--output", metavar="OUT.exr", required=True,
                    help="the EXR file to write (must end in .exr)")
+    add_blend_choice(r)
     r.add_argument("--method", choices=core_render.METHODS, default=d.method,
                    help=f"rendering method (default: {d.method}; pt = volumetric path tracer)")
     r.add_argument("--spp", type=_number(int, 1, what="an integer >= 1"), default=d.spp,
@@ -163,14 +174,16 @@ def build_parser():
                                    "kind, the medium, bounce limits, resolution, warnings.")
     i.add_argument("scene", metavar="SCENE", help="a .blend file or a VolCache scene (.npz)")
     i.add_argument("--json", action="store_true", help="print the same as JSON")
+    add_blend_choice(i)
     add_probe_parser(sub)
     return p
 
 
 # --------------------------------------------------------------------------- scenes
 
-def load_scene(path):
-    """A core Scene from a .blend (through blend_io, which imports bpy) or an .npz."""
+def load_scene(path, scene=None, view_layer=None):
+    """A core Scene from a .blend (through blend_io, which imports bpy) or an
+    .npz; `scene` and `view_layer` name a .blend's scene and view layer."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise _BadInput(f"scene file '{path}' does not exist")
@@ -187,8 +200,11 @@ def load_scene(path):
         # output (info --json must stay parseable)
         with _stdout_to_stderr():
             from . import blend_io  # imports bpy
-            return blend_io.load_blend(path)
+            return blend_io.load_blend(path, scene=scene, view_layer=view_layer)
     if ext == ".npz" or head.startswith(b"PK"):
+        if scene is not None or view_layer is not None:
+            raise _BadInput(f"--scene and --view-layer choose among a .blend's scenes; "
+                            f"'{path}' is a VolCache scene (.npz), which holds one")
         from ..core.scene import Scene
         try:
             return Scene.load(path)
@@ -427,7 +443,7 @@ def cmd_render(args):
         _check_writable(p, what)
 
     t0 = time.perf_counter()
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, args.scene_name, args.view_layer)
     t_load = time.perf_counter() - t0
     _warn(scene.warnings)
 
@@ -464,7 +480,8 @@ def cmd_render(args):
             spp = result.stats.get("spp")
             if spp is not None:
                 meta["volcache.spp"] = spp
-            exr.write_exr(out, result.layers, metadata=meta, staged=staged)
+            exr.write_exr(out, result.layers, view_layer=args.view_layer or "ViewLayer",
+                          metadata=meta, staged=staged)
             if png_path:
                 png.write_png_preview(png_path, result.combined, staged=staged)
             if args.records:
@@ -517,7 +534,7 @@ def cmd_render(args):
 
 
 def cmd_info(args):
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, args.scene_name, args.view_layer)
     info = scene_info(scene)
     if args.json:
         print(json.dumps(dict(info, path=os.path.abspath(args.scene)), indent=2,
