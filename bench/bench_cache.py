@@ -54,7 +54,12 @@ RMSE-ref = sqrt(RMSE^2 - e^2) with e the reference's own error, the
 estimate of the error against the true image that the ratios, the equal-error
 interpolation and the figure use. Rows are
 also written as JSON (--json). Timings are wall-clock with --threads threads
-for every renderer on whatever else the machine is doing.
+for every renderer on whatever else the machine is doing; the cache runs
+also keep their CPU seconds (all threads, `cpu_seconds`) and the share of
+the machine's time its host stole meanwhile (`steal`, from /proc/stat), and
+4.'s time ratio is printed on both: with the steal of a busy host (up to
+half the time here) the wall-clock of the same work varies by 40% between
+runs minutes apart, its CPU time by about 10%.
 """
 
 from __future__ import annotations
@@ -172,6 +177,25 @@ def reference(name, scale, spp, seed, threads, refresh=False):
     return {k: (halves[0][k], halves[1][k]) for k in KEYS + LAYER_KEYS}, sec
 
 
+def _cpu_stat():
+    """(steal, total) jiffies of the machine from /proc/stat (None elsewhere):
+    the share of time a virtual machine's host gave to others, which slows
+    wall-clock without showing in this process's CPU seconds."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (v[7] if len(v) > 7 else 0), sum(v[:8])
+
+
+def _steal_since(a):
+    b = _cpu_stat()
+    if a is None or b is None or b[1] <= a[1]:
+        return None
+    return (b[0] - a[0]) / (b[1] - a[1])
+
+
 def errors(img, ref, floor=0.0):
     """(RMSE, relMSE, mean ratio, RMSE less the reference's own error): the
     reference's noise adds its variance to the mean square error of anything
@@ -227,9 +251,18 @@ def equal_error(rows, aniso):
             r1[field] = dict(aniso_records=n2, aniso_seconds=s2, records_bound=how,
                              seconds_bound=how_s, records_ratio=n2 / r1["records_total"],
                              time_ratio=s2 / r1["seconds"])
+            cpu = ""
+            if all("cpu_seconds" in r for r in aniso + [r1]):
+                # CPU seconds: the same work costs the same whatever else the
+                # machine's host runs, which wall-clock between runs does not
+                c2, how_c = _needs(e1, aniso, "cpu_seconds", key)
+                r1[field].update(aniso_cpu_seconds=c2, cpu_bound=how_c,
+                                 cpu_ratio=c2 / r1["cpu_seconds"])
+                cpu = (f"; CPU {how_c}{c2:.0f} s ({c2 / r1['cpu_seconds']:.2f}x its "
+                       f"{r1['cpu_seconds']:.0f} s)")
             print(f"  at {_label(r1)}'s {what} {e1:.2e}: cache2-aniso needs {how}{n2:.0f} "
                   f"records ({n2 / r1['records_total']:.2f}x its {r1['records_total']}) and "
-                  f"{how_s}{s2:.0f} s ({s2 / r1['seconds']:.2f}x its {r1['seconds']:.0f} s)")
+                  f"{how_s}{s2:.0f} s ({s2 / r1['seconds']:.2f}x its {r1['seconds']:.0f} s){cpu}")
 
 
 def _label(row):
@@ -529,15 +562,17 @@ def main(argv=None):
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
-            t = time.perf_counter()
+            t, c, st0 = time.perf_counter(), time.process_time(), _cpu_stat()
             r = render(scene, s)
-            sec = time.perf_counter() - t
+            sec, cpu = time.perf_counter() - t, time.process_time() - c
+            steal = _steal_since(st0)
             st = r.stats
             row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
-                       directions=args.directions, seconds=sec, placing=st["time_placing"],
+                       directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
+                       placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),
                        cache_queries=st["cache_queries"], errors=measure(_ours(r.layers)))
@@ -548,7 +583,9 @@ def main(argv=None):
                 records.append((_label(row), r.records))
             print(f"{_label(row):<34} {sec:7.1f} ({st['time_placing']:5.1f}+"
                   f"{st['time_rendering']:5.1f}) {st['records']['single']:6d}/"
-                  f"{st['records']['multiple']:<6d} {cols(row['errors'])}", flush=True)
+                  f"{st['records']['multiple']:<6d} {cols(row['errors'])}"
+                  + (f" | CPU {cpu:.0f} s" + (f", steal {100 * steal:.0f}%" if steal else "")),
+                  flush=True)
             dump()
             if (args.no_equal_time or method not in ("cache2-aniso", "cache1")
                     or (method == "cache2-aniso" and max_ratio != args.max_ratio[0])):

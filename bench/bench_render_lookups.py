@@ -1,0 +1,67 @@
+"""The render's cache lookups at different chunk sizes and index floors:
+the same render, one configuration after the other in one process, in
+rounds (the machine's speed drifts, so each round is a fair comparison and
+the rounds show the spread). A script, not a test: prints seconds.
+
+    .venv/bin/python bench/bench_render_lookups.py patio --threads 2 \
+        --configs 4096,262144 65536,262144 65536,0 --rounds 2
+
+A configuration is CHUNK,FLOOR: the points per `interpolate` chunk and
+`RENDER_MIN_ENTRIES`, the floor under the render index's entry budget
+(docs/cache.md §4). The default settings are the fastest ones of the README
+(direct single scattering, 4 surface paths, stride 4); --paper uses the
+paper's cached single scattering at ε 0.5 / 1.5 instead.
+"""
+import argparse
+import pathlib
+import time
+
+import volcache.core.integrators.cached as cached
+import volcache.core.interpolation as interpolation
+from volcache.core.render import RenderSettings, render
+from volcache.volcache_addon.cli import load_scene
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene", nargs="?", default="patio", help="a sample scene's name")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--scale", type=float, default=1.0, help="resolution scale (1: 400x300)")
+    ap.add_argument("--configs", nargs="+", default=["4096,262144", "65536,262144", "65536,0"])
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--paper", action="store_true", help="cached single scattering, ε 0.5 / 1.5")
+    a = ap.parse_args(argv)
+    configs = [tuple(int(v) for v in c.split(",")) for c in a.configs]
+    scene = load_scene(str(ROOT / "sample_blends" / f"{a.scene}.blend"))
+    if a.paper:
+        kw = dict(eps_single=0.5, eps_multiple=1.5)
+    else:
+        kw = dict(single_scattering="direct", direct_samples=4, surface_paths=4, march_stride=4,
+                  eps_single=0.25, eps_multiple=0.1)
+    defaults = interpolation.interpolate.__defaults__
+    chunk_at = interpolation.interpolate.__code__.co_varnames.index("chunk") - 3
+    floor0 = cached.RENDER_MIN_ENTRIES
+    try:
+        for rnd in range(a.rounds):
+            for chunk, floor in configs:
+                d = list(defaults)
+                d[chunk_at] = chunk
+                interpolation.interpolate.__defaults__ = tuple(d)
+                cached.RENDER_MIN_ENTRIES = floor
+                s = RenderSettings(method="cache2-aniso", directions=256, spp=16, seed=1,
+                                   threads=a.threads, resolution_scale=a.scale, **kw)
+                t = time.perf_counter()
+                st = render(scene, s).stats
+                print(f"round {rnd}  chunk {chunk:6d}  floor {floor:7d}: "
+                      f"{time.perf_counter() - t:6.2f} s  (placing {st['time_placing']:.2f}, "
+                      f"rendering {st['time_rendering']:.2f})", flush=True)
+    finally:
+        interpolation.interpolate.__defaults__ = defaults
+        cached.RENDER_MIN_ENTRIES = floor0
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
