@@ -423,6 +423,8 @@ def test_scene_and_view_layer_choose_what_is_exported(tmp_path, bpy_empty):
     assert triangles("--view-layer", "Bare") == 0
     assert triangles("--scene", "Back") == 6
     assert triangles("--scene", "Back", "--view-layer", "ViewLayer") == 6
+    r = run("probe", path, "--at", "0", "0", "0", "--view-layer", "Top")
+    assert r.returncode == 2 and "has no view layer 'Top'" in r.stderr, r.stderr
 
     r = run("render", path, "-o", tmp_path / "bare.exr", "--view-layer", "Bare", "--spp", "1",
             "--threads", "1", "-q", "--no-png")

@@ -76,6 +76,8 @@ def add_probe_parser(subparsers):
     p.add_argument("--threads", type=_number(int, 0, "an integer >= 0"), default=0,
                    metavar="N", help="worker threads (default: 0 = all cores)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    from .cli import add_blend_choice   # here: cli imports this module
+    add_blend_choice(p)
     return p
 
 
@@ -136,7 +138,7 @@ def _format(res):
 def probe_main(args) -> int:
     """The `probe` command (args from `add_probe_parser`)."""
     from .cli import load_scene
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, args.scene_name, args.view_layer)
     res = probe(scene, args.at, gradients=args.gradients, directions=args.directions,
                 steps=args.steps, seed=args.seed, threads=args.threads)
     if args.json:
