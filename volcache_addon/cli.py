@@ -60,14 +60,14 @@ class _Parser(argparse.ArgumentParser):
         raise _BadInput(f"{self.prog}: error: {message}")
 
 
-def add_blend_choice(p):
+def add_blend_choice(p, exr=False):
     """--scene and --view-layer: which of a .blend's scenes and view layers to
     export (the file's active ones by default)."""
     p.add_argument("--scene", dest="scene_name", metavar="NAME", default=None,
                    help="the .blend's scene to use (default: its active scene)")
     p.add_argument("--view-layer", dest="view_layer", metavar="NAME", default=None,
-                   help="that scene's view layer to use (default: its active view layer); "
-                        "the EXR's layers are then named NAME.Combined, ...")
+                   help="that scene's view layer to use (default: its active view layer)"
+                        + ("; the EXR's layers are then named NAME.Combined, ..." if exr else ""))
 
 
 def build_parser():
@@ -89,7 +89,7 @@ def build_parser():
     r.add_argument("scene", metavar="SCENE", help="a .blend file or a VolCache scene (.npz)")
     r.add_argument("-o", "--output", metavar="OUT.exr", required=True,
                    help="the EXR file to write (must end in .exr)")
-    add_blend_choice(r)
+    add_blend_choice(r, exr=True)
     r.add_argument("--method", choices=core_render.METHODS, default=d.method,
                    help=f"rendering method (default: {d.method}; pt = volumetric path tracer)")
     r.add_argument("--spp", type=_number(int, 1, what="an integer >= 1"), default=d.spp,
