@@ -128,6 +128,8 @@ BAD = [
     (["render", "SCENE", "-o", "afile/out.exr"], "the folder '{tmp}/afile' does not exist"),
     (["render", "SCENE", "-o", "out.exr", "--stats-json", "nowhere/s.json"], "stats JSON"),
     (["render", "SCENE", "-o", "out.png"], "must end in .exr"),
+    (["render", "SCENE", "-o", "out.exr", "--view-layer", "Top"],
+     "is a VolCache scene (.npz), which holds one"),
     (["render", "SCENE"], "the following arguments are required: -o/--output"),
     (["render", "SCENE", "-o", "out.exr", "--png", "p.png", "--no-png"], "not allowed with"),
     ([], "the following arguments are required: COMMAND"),
