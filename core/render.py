@@ -40,6 +40,16 @@ CACHE_METHODS = METHODS[1:]
 # estimation along the camera rays (integrators/cached.py)
 SINGLE_SCATTERING = ("cache", "direct")
 
+# Named starting points (RenderSettings fields). "fast": the fastest route to a
+# clean image measured on the sample scenes (docs/cache.md §8-11; statues
+# 0.16-0.21x, patio 0.48-0.51x Cycles' RMSE at equal time, the latter with
+# eps_multiple 0.1): the lamps sampled along the camera rays, only multiple
+# scattering cached, 4 surface paths per camera sample, lookups every 4th step.
+PRESETS = {
+    "fast": dict(method="cache2-aniso", single_scattering="direct", direct_samples=4,
+                 surface_paths=4, march_stride=4, directions=256, spp=16),
+}
+
 # Layers every method fills (H, W, 3) besides "Combined" (H, W, 4, alpha 1).
 # A path's contribution goes to the layer of its first vertex after the camera:
 # a surface (with the emission seen directly) or a medium scatter, split into

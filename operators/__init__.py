@@ -1,8 +1,8 @@
-"""VolCache's operators: render, build cache, show and clear records."""
+"""VolCache's operators: render, build cache, show and clear records, presets."""
 
-from . import records, render
+from . import presets, records, render
 
-classes = render.classes + records.classes
+classes = render.classes + records.classes + presets.classes
 
 
 def register():

@@ -144,3 +144,17 @@ def test_settings_map_to_the_core(registered):
             p.method = ident
             with pytest.raises(SceneError, match="not available yet"):
                 to_render_settings(p)
+
+
+def test_fast_preset_sets_what_the_core_preset_says(registered):
+    """The Fast Settings button (volcache.apply_preset) gives the core's
+    'fast' preset once translated, and leaves the other settings alone."""
+    from volcache.core.render import PRESETS
+    from volcache.volcache_addon.properties import to_render_settings
+    p = registered.context.scene.volcache
+    p.seed, p.eps_multiple, p.samples = 9, 0.1, 3
+    assert registered.ops.volcache.apply_preset(preset="fast") == {'FINISHED'}
+    s = to_render_settings(p)
+    assert {f: getattr(s, f) for f in PRESETS["fast"]} == PRESETS["fast"]
+    assert s.seed == 9 and s.eps_multiple == pytest.approx(0.1)   # a float property: float32
+    assert p.method == "CACHE2_ANISO" and p.single_scattering == "DIRECT"

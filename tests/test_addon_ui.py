@@ -101,7 +101,7 @@ def test_render_panels_poll_and_draw_for_every_method(registered):
         assert set(properties._annotations()) <= shown  # every setting is in a panel
         ops = {name for kind, name in drawn if kind == "operator"}
         assert ops == {"volcache.render", "volcache.build_cache", "volcache.show_records",
-                       "volcache.clear_records"}
+                       "volcache.clear_records", "volcache.apply_preset"}
         warned = any(kind == "label" and "not available yet" in text for kind, text in drawn)
         assert warned == (not properties.method_available(ident))
     # the panels belong to the VolCache engine only

@@ -230,6 +230,31 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
     assert (tmp_path / "prev.png").exists() and not (tmp_path / "b.png").exists()
 
 
+def test_preset_fills_what_the_command_line_leaves_out(tmp_path, scene_file, monkeypatch):
+    """--preset fast gives the README's fastest settings; an option given as
+    well wins, wherever it stands on the command line."""
+    calls = []
+    monkeypatch.setattr(core_render, "render", fake_render(calls))
+    fast = core_render.PRESETS["fast"]
+    fields = ("method", "single_scattering", "direct_samples", "surface_paths", "march_stride",
+              "directions", "spp")
+    assert set(fast) == set(fields)
+    base = ["render", str(scene_file), "-o", str(tmp_path / "a.exr"), "--quiet", "--no-png"]
+    assert cli.main(base + ["--preset", "fast"]) == 0
+    assert {f: getattr(calls[-1], f) for f in fields} == fast
+    assert (calls[-1].method, calls[-1].march_stride) == ("cache2-aniso", 4)
+    assert cli.main(base[:2] + ["--spp", "3", "--march-stride=2"] + base[2:]
+                    + ["--preset", "fast", "--eps-multiple", "0.1"]) == 0
+    got = calls[-1]
+    assert (got.spp, got.march_stride, got.eps_multiple) == (3, 2, 0.1)
+    assert (got.single_scattering, got.surface_paths, got.directions) == ("direct", 4, 256)
+    assert cli.main(base) == 0                      # no preset: the defaults
+    assert (calls[-1].method, calls[-1].spp) == ("pt", core_render.RenderSettings().spp)
+    r = run("render", scene_file, "-o", tmp_path / "b.exr", "--preset", "fastest")
+    assert r.returncode == 2 and "argument --preset: invalid choice: 'fastest'" in r.stderr
+    assert "fast: --method cache2-aniso" in " ".join(run("render", "--help").stdout.split())
+
+
 def test_ctrl_c_cancels_and_writes_nothing(tmp_path, scene_file, monkeypatch, capsys):
     def render(scene, settings, progress=None, cancel=None):
         os.kill(os.getpid(), signal.SIGINT)  # the user presses Ctrl-C once

@@ -70,6 +70,26 @@ def add_blend_choice(p, exr=False):
                         + ("; the EXR's layers are then named NAME.Combined, ..." if exr else ""))
 
 
+def _preset_text(name):
+    return " ".join(f"--{k.replace('_', '-')} {v}" for k, v in core_render.PRESETS[name].items())
+
+
+def _apply_preset(args, argv):
+    """Fill the preset's settings into `args` where the command line did not
+    give them: an explicit option always wins over the preset."""
+    if getattr(args, "preset", None) is None:
+        return args
+    p = build_parser()
+    render = p._subparsers._group_actions[0].choices["render"]
+    for a in render._actions:
+        a.default = argparse.SUPPRESS
+    given = vars(p.parse_args(argv))
+    for field, value in core_render.PRESETS[args.preset].items():
+        if field not in given:
+            setattr(args, field, value)
+    return args
+
+
 def build_parser():
     d = core_render.RenderSettings()
     p = _Parser(prog="python -m volcache",
@@ -90,6 +110,9 @@ def build_parser():
     r.add_argument("-o", "--output", metavar="OUT.exr", required=True,
                    help="the EXR file to write (must end in .exr)")
     add_blend_choice(r, exr=True)
+    r.add_argument("--preset", choices=sorted(core_render.PRESETS), default=None,
+                   help="start from named settings; options given as well override them. "
+                        "fast: " + _preset_text("fast"))
     r.add_argument("--method", choices=core_render.METHODS, default=d.method,
                    help=f"rendering method (default: {d.method}; pt = volumetric path tracer)")
     r.add_argument("--spp", type=_number(int, 1, what="an integer >= 1"), default=d.spp,
@@ -546,7 +569,7 @@ def cmd_info(args):
 
 def main(argv=None):
     try:
-        args = build_parser().parse_args(argv)
+        args = _apply_preset(build_parser().parse_args(argv), argv)
     except _BadInput as e:
         print(e, file=sys.stderr)
         return EXIT_BAD_INPUT

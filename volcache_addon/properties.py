@@ -219,6 +219,25 @@ CACHE_FIELDS = {
 }
 
 
+def apply_preset(props, name):
+    """Set the scene's VolCache settings to the core's preset `name`
+    (`core.render.PRESETS`), leaving the others as they are."""
+    ident = {core: i for i, core, _, _ in METHODS}
+    field_to_prop = {f: p for p, f in CACHE_FIELDS.items()}
+    for field, value in core_render.PRESETS[name].items():
+        if field == "method":
+            props.method = ident[value]
+        elif field == "spp":
+            props.samples = value
+        elif field == "single_scattering":
+            props.single_scattering = value.upper()
+        elif field in field_to_prop:
+            setattr(props, field_to_prop[field], value)
+        else:  # a preset field this file does not map: the add-on and core disagree
+            raise SceneError(f"VolCache internal error: preset '{name}' sets '{field}', "
+                             "which the add-on has no setting for")
+
+
 def to_render_settings(props, **overrides):
     """`scene.volcache` -> `core.render.RenderSettings`.
 

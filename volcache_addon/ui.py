@@ -81,6 +81,8 @@ class VOLCACHE_RENDER_PT_main(VolCachePanel, bpy.types.Panel):
         row.scale_y = 1.3
         row.operator("volcache.render", text="Render", icon='RENDER_STILL')
         row.operator("volcache.build_cache", text="Build Cache", icon='OUTLINER_DATA_LIGHTPROBE')
+        layout.operator("volcache.apply_preset", text="Fast Settings",
+                        icon='PRESET').preset = "fast"
 
 
 class VOLCACHE_RENDER_PT_sampling(VolCachePanel, bpy.types.Panel):
