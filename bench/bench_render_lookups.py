@@ -41,7 +41,8 @@ def main(argv=None):
         kw = dict(single_scattering="direct", direct_samples=4, surface_paths=4, march_stride=4,
                   eps_single=0.25, eps_multiple=0.1)
     defaults = interpolation.interpolate.__defaults__
-    chunk_at = interpolation.interpolate.__code__.co_varnames.index("chunk") - 3
+    code = interpolation.interpolate.__code__     # defaults cover the last parameters
+    chunk_at = code.co_varnames.index("chunk") - (code.co_argcount - len(defaults))
     floor0 = cached.RENDER_MIN_ENTRIES
     try:
         for rnd in range(a.rounds):

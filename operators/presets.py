@@ -7,11 +7,14 @@ from ..core import render as core_render
 from ..core.errors import SceneError
 from ..volcache_addon import properties
 
-DESCRIPTIONS = {
-    "fast": ("Fast", "The fastest route to a clean image on the sample scenes: Second-Order "
-             "Cache, Anisotropic, lamps sampled along the camera rays (Direct), 4 surface "
-             "paths, cache lookups every 4th step, 256 directions, 16 samples"),
-}
+LABELS = {"fast": ("Fast", "The fastest route to a clean image on the sample scenes")}
+
+
+def _description(name):
+    """The preset's label text and what it sets, from the core's own values."""
+    label, why = LABELS[name]
+    sets = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in core_render.PRESETS[name].items())
+    return label, f"{why}: {sets}"
 
 
 class VOLCACHE_OT_apply_preset(bpy.types.Operator):
@@ -22,7 +25,7 @@ class VOLCACHE_OT_apply_preset(bpy.types.Operator):
 
     preset: EnumProperty(
         name="Preset",
-        items=[(k, *DESCRIPTIONS[k]) for k in sorted(core_render.PRESETS)],
+        items=[(k, *_description(k)) for k in sorted(core_render.PRESETS)],
         description="Which settings to apply")
 
     def execute(self, context):
@@ -31,7 +34,7 @@ class VOLCACHE_OT_apply_preset(bpy.types.Operator):
         except SceneError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
-        self.report({'INFO'}, f"VolCache: {DESCRIPTIONS[self.preset][0]} settings applied")
+        self.report({'INFO'}, f"VolCache: {LABELS[self.preset][0]} settings applied")
         return {'FINISHED'}
 
 

@@ -93,27 +93,33 @@ def _names(coll):
     return ", ".join(f"'{x.name}'" for x in coll) or "none"
 
 
+def _find(coll, name, what, owner):
+    item = coll.get(name)
+    if item is None:
+        raise SceneError(f"{owner} has no {what} '{name}' (its {what}s: {_names(coll)})")
+    return item
+
+
+def _activate(bpy, attr, what, item):
+    """Make `item` the context's `attr` through the window (which the bpy
+    module has even in the background), as Blender's `-S` does for scenes."""
+    if item == getattr(bpy.context, attr):
+        return
+    if bpy.context.window is None:
+        raise SceneError(f"cannot switch to {what} '{item.name}' without a Blender window; "
+                         f"make it the active {what} and save the file")
+    setattr(bpy.context.window, attr, item)
+
+
 def _choose(bpy, path, scene_name, view_layer_name):
-    """Make the named scene and view layer the context's (the window's, which
-    the bpy module has even in the background), as Blender's `-S` does for
-    scenes. None keeps the file's active one."""
-    win = bpy.context.window
-    for what, name, attr in (("scene", scene_name, "scene"),
-                             ("view layer", view_layer_name, "view_layer")):
-        if name is None:
-            continue
-        if attr == "scene":
-            owner, coll = f"'{path}'", bpy.data.scenes
-        else:
-            owner, coll = f"scene '{bpy.context.scene.name}'", bpy.context.scene.view_layers
-        item = coll.get(name)
-        if item is None:
-            raise SceneError(f"{owner} has no {what} '{name}' (its {what}s: {_names(coll)})")
-        if item != getattr(bpy.context, attr):
-            if win is None:
-                raise SceneError(f"cannot switch to {what} '{name}' without a Blender window; "
-                                 f"make it the active {what} and save the file")
-            setattr(win, attr, item)
+    """Make the named scene and view layer the context's; None keeps the
+    file's active one."""
+    if scene_name is not None:
+        _activate(bpy, "scene", "scene", _find(bpy.data.scenes, scene_name, "scene", f"'{path}'"))
+    if view_layer_name is not None:
+        sc = bpy.context.scene
+        _activate(bpy, "view_layer", "view layer",
+                  _find(sc.view_layers, view_layer_name, "view layer", f"scene '{sc.name}'"))
 
 
 def load_blend(path, scene=None, view_layer=None):
