@@ -84,10 +84,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import proxy
+from . import nee, proxy
 from .errors import SceneError
 from .lights import LightSet, MeshLight, PointSampler, SpotSampler, SunSampler
-from .sampling import INV_4PI, INV_PI, cosine_hemisphere, dot, pixel_offsets, uniform_sphere
+from .sampling import INV_4PI, INV_PI, cosine_hemisphere, dot, uniform_sphere
 from .sphere_grid import SphereGrid, directions_for, random_rotations
 
 FOUR_PI = 4.0 * np.pi
@@ -583,11 +583,16 @@ class RecordEstimator:
     # ------------------------------------------------------------------ public
     def close(self):
         """Release the ray caster's and the derivatives' worker threads."""
+        self.close_threads()
+        self.caster.close()
+
+    def close_threads(self):
+        """Release the derivatives' worker threads only (a caster shared
+        with its owner stays open; the next estimate starts them again)."""
         with self._pool_lock:
             pool, self._pool = self._pool, None
         if pool is not None:
             pool.shutdown(wait=True)
-        self.caster.close()
 
     def estimate(self, points, seed=0, source=None, surface_source=None):
         """Estimate both caches at `points` (P, 3); points outside the medium
@@ -940,38 +945,13 @@ class RecordEstimator:
     # ------------------------------------------------------------------ pieces
     def _nee_value(self, x0, rng, stats):
         """Single scattering at x0 from the non-delta lights: light sampling,
-        `light_samples` stratified samples per point."""
-        P = len(x0)
-        lights = self.lights
-        nd = np.array([i for i, l in enumerate(lights.lights) if not l.delta], np.int64)
-        if not len(nd) or not self.medium:
-            return np.zeros((P, 3))
-        M = int(self.settings.light_samples)
-        pr = lights.select[nd] / lights.select[nd].sum()
-        cdf = np.cumsum(pr)
-        p = np.repeat(x0, M, axis=0)
-        u = pixel_offsets(rng, np.tile(np.arange(M), P), M)
-        j = np.minimum(np.searchsorted(cdf, rng.random(P * M) * cdf[-1], side="right"),
-                       len(nd) - 1)
-        k = nd[j]
-        wi, dist, L, pdf, delta, on_surf, _ = lights.sample(p, np.zeros_like(p), None, u, k=k)
-        pdf = pdf / lights.select[k] * pr[j]
-        ok = (pdf > 0) & (L.max(axis=1) > 0)
-        contrib = np.zeros((P * M, 3))
-        m = np.nonzero(ok)[0]
-        if len(m):
-            tmax = dist[m].copy()
-            short = on_surf[m] & np.isfinite(tmax)
-            tmax[short] = tmax[short] * (1.0 - 1e-6) - 4.0 * self.caster.eps
-            vis = ~self.caster.occluded(p[m], wi[m], tmax)
-            stats["nee_rays"] += len(m)
-            cv = L[m] / pdf[m][:, None]
-            if vis.any():
-                v = np.nonzero(vis)[0]
-                cv[v] *= self.geom.transmittance(p[m][v], wi[m][v], tmax[v])
-            cv[~vis] = 0.0
-            contrib[m] = cv
-        return (self.sigma_s * INV_4PI)[None, :] * contrib.reshape(P, M, 3).mean(axis=1)
+        `light_samples` stratified samples per point (`nee.single_scattering`)."""
+        if not self.medium:
+            return np.zeros((len(x0), 3))
+        v, rays = nee.single_scattering(self.lights, self.caster, self.geom, x0, rng,
+                                        int(self.settings.light_samples))
+        stats["nee_rays"] += rays
+        return v
 
     def _h_layer(self, c, N):
         """The moving-frame term's layer (value c per point, kind "h") and the
