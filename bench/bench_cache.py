@@ -282,6 +282,8 @@ def _label(row):
         q += " no-cache-bounces"
     if (row.get("surface_paths") or 1) > 1:
         q += f" surface-paths={row['surface_paths']}"
+    if row.get("near_light") is not None and row.get("single_scattering") != "direct":
+        q += f" near={row['near_light']:.2g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -450,6 +452,9 @@ def main(argv=None):
     ap.add_argument("--max-ratio", type=float, nargs="+", default=[None],
                     help="cache2-aniso's axis-ratio cap(s): one run per value and --eps pair "
                          "(default: the renderer's 10)")
+    ap.add_argument("--near-light", type=float, default=None,
+                    help="single cache: NEE instead of records this close to a light, in "
+                         "metres (RenderSettings.near_light; default: from the scene, 0: off)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),
@@ -559,6 +564,8 @@ def main(argv=None):
                 extra["direct_samples"] = args.direct_samples
             extra["cache_bounces"] = args.cache_bounces
             extra["surface_paths"] = args.surface_paths
+            if args.near_light is not None:
+                extra["near_light"] = args.near_light
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -571,6 +578,7 @@ def main(argv=None):
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
+                       near_light=st.get("near_light"),
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
                        placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],

@@ -163,6 +163,7 @@ DEFAULT_TAU = 0.5         # neighbour check: relative disagreement that shrinks 
 MAX_ROUNDS = 64           # guard on placement rounds per batch of points
 COVERAGE_CHUNK = 1 << 16  # points per coverage query
 LIGHT_CLIP_FLOOR = 16.0   # light clipping may shrink records down to r_min / 16
+NEAR_LIGHT = 0.01         # default near-light distance, fraction of the scene's diagonal
 
 
 @dataclass
@@ -191,6 +192,7 @@ class CacheParams:
     weight_kind: str = "smooth"
     threads: int = 0
     diag: float = 1.0
+    near_light: float = 0.0   # single cache: no records this close to a light (`near_lights`)
 
     def ladder(self):
         """Cell sizes of the thinning grid: r_max, r_max/2, ... down to r_min,
@@ -261,6 +263,8 @@ def resolve_params(scene, settings, width, height):
     else:
         r_cap = {k: r_max for k in eps}
     r_cap = {k: float(min(max(v, r_min), r_max)) for k, v in r_cap.items()}
+    near = getattr(settings, "near_light", None)
+    near = NEAR_LIGHT * diag if near is None else float(near)
     return CacheParams(method=method, metric=metric, anisotropic=aniso, eps_user=eps_user,
                        eps=eps, r_min=r_min, r_max=r_max, r_check=r_check, r_cap=r_cap,
                        max_ratio=float(getattr(settings, "max_ratio", DEFAULT_MAX_RATIO)),
@@ -269,7 +273,7 @@ def resolve_params(scene, settings, width, height):
                        floor=float(getattr(settings, "error_floor", DEFAULT_FLOOR)),
                        directions=int(settings.directions), steps=int(settings.record_steps),
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
-                       threads=int(settings.threads), diag=diag)
+                       threads=int(settings.threads), diag=diag, near_light=near)
 
 
 # --------------------------------------------------------------------------- regions
@@ -338,10 +342,12 @@ def _seed(*parts):
 
 # --------------------------------------------------------------------------- light surfaces
 
-def light_distances(scene, x):
+def light_distances(scene, x, within=np.inf):
     """Distance from points x (n, 3) to the nearest surface of a light rays
     pass through (area lights: their polygon, bounded by its rectangle;
-    sphere lights: their sphere), inf without such lights."""
+    sphere lights: their sphere), inf without such lights. With `within`,
+    points farther than that from every light may get inf instead of their
+    distance (a bounding-sphere test first: march points are millions)."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
     out = np.full(len(x), np.inf)
     for light in scene.lights:
@@ -350,15 +356,47 @@ def light_distances(scene, x):
             lu, lv = np.linalg.norm(u), np.linalg.norm(v)
             if not (lu > 0 and lv > 0):
                 continue
-            q = x - light.position
+            bound = 0.5 * np.hypot(lu, lv)
+        elif light.kind == "sphere":
+            bound = float(light.radius)
+        else:
+            continue
+        i, q = _near_bound(x, light.position, bound + within)
+        if light.kind == "area":
             a = np.clip(q @ (u / lu), -lu / 2, lu / 2)
             b = np.clip(q @ (v / lv), -lv / 2, lv / 2)
-            c = light.position + a[:, None] * (u / lu) + b[:, None] * (v / lv)
-            out = np.minimum(out, np.linalg.norm(x - c, axis=1))
-        elif light.kind == "sphere":
-            out = np.minimum(out, np.abs(np.linalg.norm(x - light.position, axis=1)
-                                         - light.radius))
+            dist = np.linalg.norm(q - a[:, None] * (u / lu) - b[:, None] * (v / lv), axis=1)
+        else:
+            dist = np.abs(np.linalg.norm(q, axis=1) - light.radius)
+        out[i] = np.minimum(out[i], dist)
     return out
+
+
+def _near_bound(x, centre, r):
+    """Indices of the points x within r of centre (all of them for r = inf),
+    and their offsets from it."""
+    q = x - np.asarray(centre, np.float64)
+    if not np.isfinite(r):
+        return np.arange(len(x)), q
+    i = np.flatnonzero(np.einsum("ij,ij->i", q, q) < r * r)
+    return i, q[i]
+
+
+def near_lights(scene, x, distance):
+    """Per point: closer than `distance` to the surface of a light rays pass
+    through (`light_distances`). There the single cache has no records: the
+    renderer takes the single scattering by next-event estimation instead
+    (`nee.single_scattering`), as it does for point and spot lights
+    everywhere. A record there could only be as large as its distance to the
+    light (`clip_at_lights`), so the shell would be tiled with ever smaller
+    records (statues at 200x150, ε 0.5: 1,402 of 1,718 single records were
+    sized by the clip, most within 0.5 m of the key light), while light
+    sampling a point near an area light is nearly noise-free (the light fills
+    much of the sampled solid angle). distance <= 0: no point is near."""
+    x = np.asarray(x, np.float64).reshape(-1, 3)
+    if not distance > 0:
+        return np.zeros(len(x), bool)
+    return light_distances(scene, x, within=distance) < distance
 
 
 def clip_at_lights(scene, rec, r_floor):
@@ -479,7 +517,8 @@ def overlap_pairs(rec, first_new, involve=None):
     return key // n, key % n
 
 
-def consistency_scales(old, new, tau, floor_lum, r_min, midpoint=True, dark_lum=None):
+def consistency_scales(old, new, tau, floor_lum, r_min, midpoint=True, dark_lum=None,
+                       ignore=None):
     """Neighbour check between the `new` records and all records (old + new),
     for pairs where one record is dark (luminance below `floor_lum`).
 
@@ -499,8 +538,11 @@ def consistency_scales(old, new, tau, floor_lum, r_min, midpoint=True, dark_lum=
     >= r_min) until the test point is on its boundary. The points that lose
     coverage get records of their own in the next rounds, so lit/dark
     boundaries are refined down to the size the records need (or r_min).
-    Pairs of lit records are left to the method's metric. Returns scale
-    factors <= 1 (s_old (n_old,), s_new (n_new,))."""
+    Pairs of lit records are left to the method's metric. `ignore(points)`
+    -> bool marks the points where no lookup uses these records (the single
+    cache's near-light shell, `near_lights`): a midpoint there is no test
+    (the front and back of an area light disagree across it, which is what
+    the shell is for). Returns scale factors <= 1 (s_old (n_old,), s_new (n_new,))."""
     n_old, n_new = len(old), len(new)
     s_all = np.ones(n_old + n_new)
     if n_new == 0 or n_old + n_new < 2:
@@ -539,6 +581,8 @@ def consistency_scales(old, new, tau, floor_lum, r_min, midpoint=True, dark_lum=
         t = 0.5 * (lo[k] + hi[k])
         p = xi[k] + t[:, None] * (xj[k] - xi[k])
         b = bad(_extrap_lum(rec, i[k], p), _extrap_lum(rec, j[k], p))
+        if ignore is not None:
+            b &= ~ignore(p)
         kb = k[b]
         shrink_rec += [i[kb], j[kb]]
         shrink_s += [t[b] * a_i[kb], (1.0 - t[b]) * a_j[kb]]
@@ -565,6 +609,7 @@ class PlacementStats:
     shrunk_new: int = 0             # new records shrunk by the neighbour check
     shrunk_old: int = 0             # older records shrunk by it
     clipped_at_lights: int = 0      # records shrunk so as not to cross a light
+    near_light_points: int = 0      # points left to the renderer's NEE (`near_lights`)
     time_estimating: float = 0.0
     time_regions: float = 0.0
     time_coverage: float = 0.0
@@ -664,6 +709,12 @@ class Placer:
                     getattr(cache, name)[lo:hi] = getattr(part, name)
         return single, multiple
 
+    def _near_light(self, k):
+        """The near-light shell test of cache k (`near_lights`), or None."""
+        if k != "single" or not self.params.near_light > 0:
+            return None
+        return lambda p: near_lights(self.scene, p, self.params.near_light)
+
     def _uncovered(self, pts, cache):
         """Per point: no record of `cache` has a positive weight there."""
         t = time.perf_counter()
@@ -703,11 +754,15 @@ class Placer:
         added = {k: 0 for k in CACHES}
         if not len(x):
             return added
+        never = {k: np.zeros(len(x), bool) for k in self.active}
+        if self._near_light("single") is not None and "single" in never:
+            never["single"] = self._near_light("single")(x)   # the renderer's NEE takes them
+            self.stats.near_light_points += int(never["single"].sum())
         pend, scale = {}, {}
         for k in self.active:
-            pend[k] = np.nonzero(self._uncovered(x, self.cache(k)))[0]
+            cand = np.flatnonzero(~never[k])
+            pend[k] = cand[self._uncovered(x[cand], self.cache(k))]
             scale[k] = np.zeros(len(x), np.int64)      # ladder rung per point
-        never = {k: np.zeros(len(x), bool) for k in self.active}
         rnd = 0
         while any(len(v) for v in pend.values()):
             if rnd >= MAX_ROUNDS:
@@ -759,7 +814,8 @@ class Placer:
                     s_old, s_new = consistency_scales(self.rec[k], rec, self.params.tau,
                                                       floor_lum, self.params.r_check[k],
                                                       self.params.midpoint,
-                                                      self.params.dark * floor_lum)
+                                                      self.params.dark * floor_lum,
+                                                      ignore=self._near_light(k))
                     if (s_new < 1).any():
                         rec.radii *= s_new[:, None]
                         self.stats.shrunk_new += int((s_new < 1).sum())

@@ -90,6 +90,7 @@ class RenderSettings:
     surface_paths: int = 1             # cache methods: tails per camera sample (K > 1: own camera rays)
     single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
     direct_samples: int = 4            # "direct": light samples per camera ray and light
+    near_light: float | None = None    # single cache: NEE, not records, this close to a light (m); None: from the scene, 0: off
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):
@@ -124,6 +125,10 @@ class RenderSettings:
             if self.march_stride is not None and not _whole(self.march_stride, 0):
                 raise SceneError(f"march stride must be a whole number >= 1 (0 = 1), got "
                                  f"{self.march_stride}")
+            if self.near_light is not None and not (np.isfinite(self.near_light)
+                                                    and self.near_light >= 0):
+                raise SceneError(f"near light distance must be >= 0 (0 = off), got "
+                                 f"{self.near_light}")
             for name in ("march_step", "radius_min", "radius_max"):
                 v = getattr(self, name)
                 if v is not None and not (np.isfinite(v) and v >= 0):

@@ -37,6 +37,18 @@ def fast(**kw):
     return RenderSettings(**base)
 
 
+def assert_means_match(res, pt, layers):
+    """Each layer's image mean over the renders `res` matches the path
+    tracer's renders `pt` (one per seed each) within 5%, and within 3x the
+    seed-to-seed spread of both, which bounds the noise of the means."""
+    for layer in layers:
+        c = np.array([r.layers[layer][..., :3].mean() for r in res])
+        p = np.array([r.layers[layer][..., :3].mean() for r in pt])
+        noise = np.hypot(*np.abs(np.diff([c, p], axis=1)).ravel()) + 0.01 * p.mean()
+        assert abs(c.mean() - p.mean()) < 3 * noise, (layer, c, p)
+        assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
+
+
 # --------------------------------------------------------------------------- limits
 
 def test_record_free_setting_gives_the_path_tracers_answer():
@@ -52,15 +64,12 @@ def test_record_free_setting_gives_the_path_tracers_answer():
            for s in (1, 2)]
     for r in res:
         st = r.stats
-        assert st["records"]["single"] == st["records"]["multiple"] == st["march_points"]
+        # (the points next to the lamp get no single record: `near_lights`)
+        assert st["near_light_points"] > 0
+        assert (st["records"]["single"] + st["near_light_points"] == st["records"]["multiple"]
+                == st["march_points"])
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
-    for layer in ("VolumeSingle", "VolumeMultiple", "Surface", "Combined"):
-        c = np.array([r.layers[layer][..., :3].mean() for r in res])
-        p = np.array([r.layers[layer][..., :3].mean() for r in pt])
-        # the seed-to-seed spread of both renderers bounds the noise of the means
-        noise = np.hypot(*np.abs(np.diff([c, p], axis=1)).ravel()) + 0.01 * p.mean()
-        assert abs(c.mean() - p.mean()) < 3 * noise, (layer, c, p)
-        assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
+    assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Surface", "Combined"))
 
 
 @pytest.mark.parametrize("sun", [False, True])
@@ -85,12 +94,32 @@ def test_direct_single_scattering_gives_the_path_tracers_answer(sun):
         assert r.stats["render_lookups_per_cache"]["single"] == 0
         assert (r.stats["single_scattering"], r.stats["direct_samples"]) == ("direct", 4)
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
-    for layer in ("VolumeSingle", "VolumeMultiple", "Combined"):
-        c = np.array([r.layers[layer][..., :3].mean() for r in res])
-        p = np.array([r.layers[layer][..., :3].mean() for r in pt])
-        noise = np.hypot(*np.abs(np.diff([c, p], axis=1)).ravel()) + 0.01 * p.mean()
-        assert abs(c.mean() - p.mean()) < 3 * noise, (layer, c, p)
-        assert abs(c.mean() / p.mean() - 1) < 0.05, (layer, c, p)
+    assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
+
+
+def test_fog_next_to_a_light_is_estimated_directly():
+    """near_light: the march points that close to the lamp take their single
+    scattering from light samples, not from records. With a distance that
+    holds the whole box nothing is cached for single scattering and every
+    layer matches the path tracer within noise (image means, two seeds
+    each; the multiple cache record-free, as above); with 0 every point is
+    the cache's."""
+    sc = lamp_box()
+    res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4,
+                           near_light=10.0, seed=s))
+           for s in (1, 2)]
+    for r in res:
+        st = r.stats
+        assert st["records"]["single"] == 0 and st["render_lookups_per_cache"]["single"] == 0
+        assert st["near_light_points"] == st["march_points"] > 0 and st["near_light_rays"] > 0
+        assert st["near_light"] == 10.0
+    pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
+    assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
+    off = render(sc, fast(near_light=0.0)).stats
+    assert off["near_light_points"] == 0
+    assert off["render_lookups_per_cache"]["single"] == off["march_points"]
+    with pytest.raises(SceneError, match="near light distance must be >= 0"):
+        render(sc, fast(near_light=-1.0))
 
 
 @pytest.mark.parametrize("stride, which", [(1, "single"), (4, "single"), (3, "single"),
@@ -264,7 +293,8 @@ def test_layers_stats_and_records():
     assert st["records"]["single"] > 0 and st["records"]["multiple"] > 0
     assert st["uncovered_lookups"] == 0
     per = st["render_lookups_per_cache"]
-    assert per["single"] == st["march_points"] and sum(per.values()) == st["render_lookups"]
+    assert per["single"] + st["near_light_points"] == st["march_points"]
+    assert sum(per.values()) == st["render_lookups"]
     from volcache.core.integrators.cached import MULTIPLE_EVERY
     assert abs(per["multiple"] * MULTIPLE_EVERY / st["march_points"] - 1) < 0.15, per
     assert st["cache_queries"] >= st["render_lookups"]

@@ -124,6 +124,8 @@ BAD = [
      "argument --march-stride: '0' is out of range (an integer >= 1)"),
     (["render", "SCENE", "-o", "out.exr", "--surface-paths", "0"],
      "argument --surface-paths: '0' is out of range (an integer >= 1)"),
+    (["render", "SCENE", "-o", "out.exr", "--near-light", "-0.1"],
+     "argument --near-light: '-0.1' is out of range (a length >= 0)"),
     (["render", "SCENE", "-o", "nowhere/out.exr"], "the folder '{tmp}/nowhere' does not exist"),
     (["render", "SCENE", "-o", "afile/out.exr"], "the folder '{tmp}/afile' does not exist"),
     (["render", "SCENE", "-o", "out.exr", "--stats-json", "nowhere/s.json"], "stats JSON"),
@@ -218,6 +220,10 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
                    "--surface-paths", "2", "--quiet"])
     assert rc == 0 and not calls[-1].cache_bounces and calls[-1].march_stride == 4
     assert calls[-1].surface_paths == 2
+    assert calls[-1].near_light is None
+    rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
+                   "cache1", "--near-light", "0", "--quiet"])
+    assert rc == 0 and calls[-1].near_light == 0.0
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

@@ -13,7 +13,8 @@ import pytest
 from volcache.core.errors import SceneError
 from volcache.core.integrators.path_tracer import _geometry
 from volcache.core.placement import (CACHES, EPS_LENGTH, LIGHT_CLIP_FLOOR, Placer, clip_at_lights,
-                                     consistency_scales, light_distances, metric_L, overlap_pairs,
+                                     consistency_scales, light_distances, metric_L, near_lights,
+                                     overlap_pairs,
                                      pixel_footprint, resolve_params, scene_diagonal, thin)
 from volcache.core.records import Records
 from volcache.core.render import RenderSettings
@@ -257,6 +258,24 @@ def test_regions_do_not_cross_a_light():
     np.testing.assert_allclose(rec.radii[2], [0.2, 0.5, 0.8])
 
 
+def test_light_distances_within_a_bound_are_the_distances():
+    """`within` skips the points far from every light (a bounding-sphere
+    test), and gives the others their exact distances: the near-light test
+    of millions of march points must be cheap, not different."""
+    sc = lamp_box()
+    rng = np.random.default_rng(4)
+    x = np.c_[rng.uniform(-1, 1, (20000, 2)), rng.uniform(0, 2, 20000)]
+    full = light_distances(sc, x)
+    for within in (0.05, 0.3, 1.0):
+        d = light_distances(sc, x, within=within)
+        close = full < within
+        assert close.sum() > 50
+        np.testing.assert_array_equal(d[close], full[close])
+        assert (d[~close] >= within).all()
+        np.testing.assert_array_equal(near_lights(sc, x, within), close)
+    assert not near_lights(sc, x, 0.0).any()
+
+
 # --------------------------------------------------------------------------- placement
 
 def placer_for(scene, method="cache2-aniso", seed=0, directions=64, **kw):
@@ -272,9 +291,13 @@ def test_cover_places_records_until_every_point_is_covered():
     pl = placer_for(sc)
     added = pl.cover(x)
     assert added["single"] > 0 and added["multiple"] > 0
+    # the points next to the lamp are left to the renderer's NEE (single cache)
+    near = near_lights(sc, x, pl.params.near_light)
+    assert 0 < near.sum() < 0.05 * len(x) and pl.stats.near_light_points == near.sum()
+    assert (light_distances(sc, pl.rec["single"].position) >= pl.params.near_light).all()
     for k in CACHES:
         assert len(pl.rec[k]) == added[k]
-        assert (pl.cache(k).coverage(x) > 0).all(), k
+        assert (pl.cache(k).coverage(x[~near if k == "single" else slice(None)]) > 0).all(), k
         r = pl.rec[k]
         # below r_min only where clipped at the lamp (single scattering)
         floor = pl.params.r_min / (LIGHT_CLIP_FLOOR if k == "single" else 1.0)
@@ -368,7 +391,9 @@ def test_sample_scene_shafts_cost_records(name, bpy_empty):
         pl = Placer(sc, params, caster, geom)
         pl.active = ["single"]
         pl.cover(x)
-        assert (pl.cache("single").coverage(x) > 0).all()
+        # all but the points next to a lamp (`near_lights`: the renderer's NEE)
+        far = ~near_lights(sc, x, params.near_light)
+        assert (pl.cache("single").coverage(x[far]) > 0).all()
         r = pl.rec["single"]
         stats[occ] = (len(r), float(np.mean(r.radii[:, 0] <= params.r_check["single"] * 1.001)))
     print(name, stats)

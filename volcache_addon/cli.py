@@ -156,6 +156,12 @@ def build_parser():
                    default=d.direct_samples, metavar="N",
                    help=f"with --single-scattering direct: light samples per camera ray and "
                         f"light (default: {d.direct_samples})")
+    c.add_argument("--near-light", type=_number(float, 0, what="a length >= 0"), default=None,
+                   metavar="M",
+                   help="with the single-scattering cache: march points closer than M to a "
+                        "lamp's surface sample the lamps instead of looking the cache up, and "
+                        "get no records (default: 1%% of the scene diagonal; 0: off, the "
+                        "paper's cache everywhere; docs/cache.md §12)")
     c.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
                    help="path-trace the fog that surfaces' bounce rays cross instead of taking "
                         "its multiple scattering from the cache where the cache covers it "
@@ -454,6 +460,7 @@ def cmd_render(args):
                         march_stride=args.march_stride, surface_paths=args.surface_paths,
                         single_scattering=args.single_scattering,
                         direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
+                        near_light=args.near_light,
                         radius_min=args.radius_min, radius_max=args.radius_max,
                         load_records=args.load_records)
     settings = core_render.RenderSettings(

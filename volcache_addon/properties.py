@@ -123,6 +123,18 @@ def _annotations():
             name="Direct Samples", default=4, min=1, max=1024, soft_max=64,
             description="With Direct single scattering: lamp samples per camera ray and "
                         "lamp. More give smoother light shafts at a cost per sample"),
+        "near_light_direct": BoolProperty(
+            name="Sample Lamps Up Close", default=True,
+            description="With Cache single scattering: right next to a lamp's surface, "
+                        "sample the lamps instead of using cache records. Records there "
+                        "would have to be tiny (no record may reach through a lamp), so "
+                        "this saves most of them and renders the glow around lamps "
+                        "more accurately"),
+        "near_light": FloatProperty(
+            name="Up to", default=0.0, min=0.0, max=100.0, soft_max=2.0,
+            subtype='DISTANCE', unit='LENGTH', precision=3,
+            description="How close to a lamp's surface the lamps are sampled instead "
+                        "of cached (0: 1% of the scene's size)"),
         "cache_bounces": BoolProperty(
             name="Cache Bounce Fog", default=True,
             description="Take the light that scatters in the fog along surfaces' bounce "
@@ -269,6 +281,8 @@ def to_render_settings(props, **overrides):
         for prop, field in CACHE_FIELDS.items():
             kw[field] = getattr(props, prop)
         kw["single_scattering"] = props.single_scattering.lower()
+        # off: 0; on: the distance, or None (the core derives it) for 0
+        kw["near_light"] = (float(props.near_light) or None) if props.near_light_direct else 0.0
     kw.update(overrides)
     settings = core_render.RenderSettings(**kw)
     settings.validate()

@@ -123,6 +123,12 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         sub = col.column()
         sub.active = props.single_scattering == "DIRECT"
         sub.prop(props, "direct_samples")
+        sub = col.column()
+        sub.active = props.single_scattering == "CACHE"
+        sub.prop(props, "near_light_direct")
+        row = sub.row()
+        row.active = props.single_scattering == "CACHE" and props.near_light_direct
+        row.prop(props, "near_light")
         col.prop(props, "cache_bounces")
         col.prop(props, "surface_paths")
         col = layout.column(align=True)

@@ -98,7 +98,8 @@ from ..batches import ordered
 from ..errors import SceneError
 from ..film import Film, PathAccumulator, PreviewThrottle
 from ..interpolation import SPLIT, RadianceCache
-from ..placement import CACHES, Placer, resolve_params
+from ..nee import single_scattering
+from ..placement import CACHES, Placer, near_lights, resolve_params
 from ..render import RenderResult
 from ..sampling import PixelStrata, dot, pixel_offsets
 from .path_tracer import PASS_SPP, PROGRESS_EVERY, _geometry, _Tracer
@@ -111,6 +112,7 @@ MAX_SWEEPS = 4             # placement passes over the render's rays (see phase 
 RENDER_MIN_ENTRIES = 1 << 18  # render caches' index: finer cells, fewer candidates per pair (docs/cache.md §4)
 TAIL_OFFSETS = 8.0         # t_tail = t_hit - 8 ray offsets / max(|cos|, MIN_TAIL_COS)
 MIN_TAIL_COS = 0.05
+NEAR_LIGHT_SAMPLES = 2     # light samples per march point next to a light (placement.near_lights)
 THIN_Q = 0.05              # tracer segments with 1 - e^-τ below this: roulette (_Tracer._thin_roulette)
 
 
@@ -159,7 +161,8 @@ class _BatchResult:
     """What one rendered batch hands back to be splatted in plan order."""
 
     __slots__ = ("pixel", "acc", "span", "cov_sum", "cov_cnt", "lookups", "uncovered",
-                 "direct_rays", "rays", "shadow_rays", "bounce_lookups", "tail_rays")
+                 "direct_rays", "rays", "shadow_rays", "bounce_lookups", "tail_rays",
+                 "near_light_points", "near_light_rays")
 
 
 class MarchBatch:
@@ -534,6 +537,10 @@ class _Session:
     def close(self):
         if self.pool is not None:
             self.pool.shutdown(wait=True)
+        placer = getattr(self, "placer", None)
+        if placer is not None:        # the estimators' own threads (the caster is ours)
+            placer.est_full.close_threads()
+            placer.est_single.close_threads()
         close = getattr(self.caster, "close", None)
         if close is not None:
             close()
@@ -614,6 +621,7 @@ class _Session:
         # to Russian roulette: 36% of patio's lookups, 0.6% of their light
         tracer.thin_q = THIN_Q
         self.direct_rays = self.uncovered = self.tail_rays = 0
+        self.near_light_points = self.near_light_rays = 0
         self.lookups = {k: 0 for k in CACHES}
         film = Film(W, H)
         previews = PreviewThrottle(preview)
@@ -639,6 +647,8 @@ class _Session:
                 self.lookups[k] += n
             self.uncovered += res.uncovered
             self.direct_rays += res.direct_rays
+            self.near_light_points += res.near_light_points
+            self.near_light_rays += res.near_light_rays
             tracer.rays += res.rays
             tracer.shadow_rays += res.shadow_rays
             tracer.cache_lookups += res.bounce_lookups
@@ -669,6 +679,7 @@ class _Session:
         out.cov_sum, out.cov_cnt = np.zeros((hi - lo, 3)), np.zeros((hi - lo, 2))
         out.lookups = {k: 0 for k in CACHES}
         out.uncovered = out.direct_rays = out.tail_rays = 0
+        out.near_light_points = out.near_light_rays = 0
         acc = PathAccumulator(N)
         if len(mb.x):
             # the multiple cache is smooth: it is looked up at every
@@ -679,8 +690,11 @@ class _Session:
                 if k not in self.placer.active:
                     continue
                 pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
-                L, ws, ok = caches[k].lookup(pts)
-                out.lookups[k] += len(pts)
+                if k == "single" and self.params.near_light > 0:
+                    L, ws, ok = self._single_near_lights(pts, pass_i, b_i, caches[k], out)
+                else:
+                    L, ws, ok = caches[k].lookup(pts)
+                    out.lookups[k] += len(pts)
                 val = (mb.w if idx is None else mb.w[idx]) * L * wk
                 _add_to(acc.values[li:li + 1], ray, val[None])
                 px = mb.pixel[ray] - lo
@@ -721,6 +735,28 @@ class _Session:
         out.rays, out.shadow_rays = tracer.rays, tracer.shadow_rays
         out.bounce_lookups = tracer.cache_lookups
         return out
+
+    def _single_near_lights(self, pts, pass_i, b_i, cache, out):
+        """The single scattering at march points: from the cache, except
+        next to a light's surface (`placement.near_lights`), where placement
+        left no records and `NEAR_LIGHT_SAMPLES` light samples per point
+        estimate it. Returns (L, weight sum, covered) as a lookup does (the
+        near points count as covered, with weight sum 0)."""
+        near = near_lights(self.scene, pts, self.params.near_light)
+        L, ws, ok = np.zeros((len(pts), 3)), np.zeros(len(pts)), np.ones(len(pts), bool)
+        far = np.flatnonzero(~near)
+        if len(far):
+            L[far], ws[far], ok[far] = cache.lookup(pts[far])
+            out.lookups["single"] += len(far)
+        n = np.flatnonzero(near)
+        if len(n):
+            seed = int(self.settings.seed) & 0xFFFFFFFF
+            rng = np.random.default_rng([seed, pass_i, b_i, 0x4EA71])
+            L[n], rays = single_scattering(self.tracer.lights, self.caster, self.geom, pts[n], rng,
+                                           NEAR_LIGHT_SAMPLES)
+            out.near_light_points += len(n)
+            out.near_light_rays += rays
+        return L, ws, ok
 
     def _tails(self, pass_i, of, pixel, index, mk, o, d, tmax, t_tail, traced, T_tail, acc,
                tracer, rng, cancel, K):
@@ -789,6 +825,9 @@ class _Session:
             "shadow_rays": self.tracer.shadow_rays,
             "point_light_direct_rays": getattr(self, "direct_rays", 0),
             "tail_camera_rays": getattr(self, "tail_rays", 0),
+            "near_light": params.near_light,
+            "near_light_points": getattr(self, "near_light_points", 0),
+            "near_light_rays": getattr(self, "near_light_rays", 0),
         }
         for k in CACHES:
             r = records[k]
