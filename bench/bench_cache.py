@@ -282,7 +282,7 @@ def _label(row):
         q += " no-cache-bounces"
     if (row.get("surface_paths") or 1) > 1:
         q += f" surface-paths={row['surface_paths']}"
-    if row.get("near_light") is not None and row.get("single_scattering") != "direct":
+    if row.get("near_light") and row.get("single_scattering") != "direct":
         q += f" near={row['near_light']:.2g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
@@ -454,7 +454,7 @@ def main(argv=None):
                          "(default: the renderer's 10)")
     ap.add_argument("--near-light", type=float, default=None,
                     help="single cache: NEE instead of records this close to a light, in "
-                         "metres (RenderSettings.near_light; default: from the scene, 0: off)")
+                         "metres (RenderSettings.near_light; default 0: off)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),

@@ -93,6 +93,16 @@ back) and at a sphere light's surface (the uniform, 4π-lit inside, where a
 record has ∇L = HL = 0): no region may cross one. world_fog's sphere light
 made VolumeSingle 5.9x too bright without it, 1.01 with it.
 
+Near lights (`near_lights`, single cache, `near_light` δ; an option, off by
+default; None: 1% of the scene's diagonal). Clipped regions are as small as their
+distance to the light, so without more the shell around a lamp in the fog
+is tiled by ever smaller records (statues at 200x150: 1,402 of 1,718 single
+records sized by the clip). Points closer than δ to a light's surface are
+never pending for the single cache: the renderer samples the lamps there
+(`nee.single_scattering`), and the neighbour check ignores disagreements
+at midpoints inside the shell, where no lookup uses the records.
+docs/cache.md §12 has the measurements.
+
 Gradient bound (cache2, off by default: `gradient_bound` / `grad_bound` κ).
 The second-order metric trusts the gradient; where the proxy's gradient is
 noisy (multiple-scattering records a few cm above a sunlit, slatted floor:
@@ -163,7 +173,7 @@ DEFAULT_TAU = 0.5         # neighbour check: relative disagreement that shrinks 
 MAX_ROUNDS = 64           # guard on placement rounds per batch of points
 COVERAGE_CHUNK = 1 << 16  # points per coverage query
 LIGHT_CLIP_FLOOR = 16.0   # light clipping may shrink records down to r_min / 16
-NEAR_LIGHT = 0.01         # default near-light distance, fraction of the scene's diagonal
+NEAR_LIGHT = 0.01         # near-light distance when asked for None, fraction of the scene's diagonal
 
 
 @dataclass

@@ -138,13 +138,13 @@ def test_settings_map_to_the_core(registered):
     p.surface_paths = 3
     assert to_render_settings(p).surface_paths == 3
     p.surface_paths = 1
-    # near lamps: on and derived by default, a distance, or off
-    assert p.near_light_direct and to_render_settings(p).near_light is None
+    # near lamps: off by default; on, a distance or (0) the core's own
+    assert not p.near_light_direct and to_render_settings(p).near_light == 0.0
+    p.near_light_direct = True
+    assert to_render_settings(p).near_light is None
     p.near_light = 0.3
     assert to_render_settings(p).near_light == pytest.approx(0.3)
-    p.near_light_direct = False
-    assert to_render_settings(p).near_light == 0.0
-    p.near_light_direct, p.near_light = True, 0.0
+    p.near_light_direct, p.near_light = False, 0.0
     p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:

@@ -64,10 +64,7 @@ def test_record_free_setting_gives_the_path_tracers_answer():
            for s in (1, 2)]
     for r in res:
         st = r.stats
-        # (the points next to the lamp get no single record: `near_lights`)
-        assert st["near_light_points"] > 0
-        assert (st["records"]["single"] + st["near_light_points"] == st["records"]["multiple"]
-                == st["march_points"])
+        assert st["records"]["single"] == st["records"]["multiple"] == st["march_points"]
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Surface", "Combined"))
 
@@ -102,8 +99,8 @@ def test_fog_next_to_a_light_is_estimated_directly():
     scattering from light samples, not from records. With a distance that
     holds the whole box nothing is cached for single scattering and every
     layer matches the path tracer within noise (image means, two seeds
-    each; the multiple cache record-free, as above); with 0 every point is
-    the cache's."""
+    each; the multiple cache record-free, as above); by default (0) every
+    point is the cache's, and None asks for 1% of the scene's diagonal."""
     sc = lamp_box()
     res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4,
                            near_light=10.0, seed=s))
@@ -115,9 +112,14 @@ def test_fog_next_to_a_light_is_estimated_directly():
         assert st["near_light"] == 10.0
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
-    off = render(sc, fast(near_light=0.0)).stats
+    off = render(sc, fast()).stats
     assert off["near_light_points"] == 0
     assert off["render_lookups_per_cache"]["single"] == off["march_points"]
+    auto = render(sc, fast(near_light=None)).stats
+    from volcache.core.placement import scene_diagonal
+    assert auto["near_light"] == pytest.approx(0.01 * scene_diagonal(sc))
+    assert 0 < auto["near_light_points"] < 0.1 * auto["march_points"]
+    assert auto["records"]["single"] < off["records"]["single"]
     with pytest.raises(SceneError, match="near light distance must be >= 0"):
         render(sc, fast(near_light=-1.0))
 
@@ -293,8 +295,8 @@ def test_layers_stats_and_records():
     assert st["records"]["single"] > 0 and st["records"]["multiple"] > 0
     assert st["uncovered_lookups"] == 0
     per = st["render_lookups_per_cache"]
-    assert per["single"] + st["near_light_points"] == st["march_points"]
-    assert sum(per.values()) == st["render_lookups"]
+    assert per["single"] == st["march_points"] and sum(per.values()) == st["render_lookups"]
+    assert st["near_light"] == 0.0 and st["near_light_points"] == 0
     from volcache.core.integrators.cached import MULTIPLE_EVERY
     assert abs(per["multiple"] * MULTIPLE_EVERY / st["march_points"] - 1) < 0.15, per
     assert st["cache_queries"] >= st["render_lookups"]

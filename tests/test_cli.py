@@ -220,10 +220,10 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
                    "--surface-paths", "2", "--quiet"])
     assert rc == 0 and not calls[-1].cache_bounces and calls[-1].march_stride == 4
     assert calls[-1].surface_paths == 2
-    assert calls[-1].near_light is None
+    assert calls[-1].near_light == 0.0
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
-                   "cache1", "--near-light", "0", "--quiet"])
-    assert rc == 0 and calls[-1].near_light == 0.0
+                   "cache1", "--near-light", "0.25", "--quiet"])
+    assert rc == 0 and calls[-1].near_light == 0.25
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

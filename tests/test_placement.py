@@ -291,13 +291,9 @@ def test_cover_places_records_until_every_point_is_covered():
     pl = placer_for(sc)
     added = pl.cover(x)
     assert added["single"] > 0 and added["multiple"] > 0
-    # the points next to the lamp are left to the renderer's NEE (single cache)
-    near = near_lights(sc, x, pl.params.near_light)
-    assert 0 < near.sum() < 0.05 * len(x) and pl.stats.near_light_points == near.sum()
-    assert (light_distances(sc, pl.rec["single"].position) >= pl.params.near_light).all()
     for k in CACHES:
         assert len(pl.rec[k]) == added[k]
-        assert (pl.cache(k).coverage(x[~near if k == "single" else slice(None)]) > 0).all(), k
+        assert (pl.cache(k).coverage(x) > 0).all(), k
         r = pl.rec[k]
         # below r_min only where clipped at the lamp (single scattering)
         floor = pl.params.r_min / (LIGHT_CLIP_FLOOR if k == "single" else 1.0)
@@ -316,6 +312,29 @@ def test_cover_places_records_until_every_point_is_covered():
     pl3 = placer_for(sc, seed=5)
     pl3.cover(x)
     assert not np.array_equal(pl3.rec["single"].L, pl.rec["single"].L)
+
+
+def test_no_single_records_next_to_a_light():
+    """near_light: the points that close to the lamp are left to the
+    renderer's NEE (`near_lights`): no single record is placed there, every
+    other point is covered, the multiple cache covers all, and the shell's
+    points cost no records (fewer than without it)."""
+    sc = lamp_box()
+    x = medium_points(sc, 3000)
+    # a layer through the lamp (its square is [-0.3, 0.3]^2 at z = 1.9)
+    x[:300] = np.c_[np.random.default_rng(3).uniform(-0.25, 0.25, (300, 2)),
+                    np.linspace(1.86, 1.94, 300)]
+    off = placer_for(sc)
+    off.cover(x)
+    pl = placer_for(sc, near_light=0.05)
+    assert pl.params.near_light == 0.05
+    pl.cover(x)
+    near = near_lights(sc, x, 0.05)
+    assert 250 < near.sum() < 600 and pl.stats.near_light_points == near.sum()
+    assert (light_distances(sc, pl.rec["single"].position) >= 0.05).all()
+    assert (pl.cache("single").coverage(x[~near]) > 0).all()
+    assert (pl.cache("multiple").coverage(x) > 0).all()
+    assert len(pl.rec["single"]) < len(off.rec["single"])
 
 
 def test_loaded_records_are_reused():

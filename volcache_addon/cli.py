@@ -156,12 +156,13 @@ def build_parser():
                    default=d.direct_samples, metavar="N",
                    help=f"with --single-scattering direct: light samples per camera ray and "
                         f"light (default: {d.direct_samples})")
-    c.add_argument("--near-light", type=_number(float, 0, what="a length >= 0"), default=None,
+    c.add_argument("--near-light", type=_number(float, 0, what="a length >= 0"), default=0.0,
                    metavar="M",
                    help="with the single-scattering cache: march points closer than M to a "
                         "lamp's surface sample the lamps instead of looking the cache up, and "
-                        "get no records (default: 1%% of the scene diagonal; 0: off, the "
-                        "paper's cache everywhere; docs/cache.md §12)")
+                        "get no records (default: 0, off: the paper's cache everywhere; about "
+                        "1%% of the scene's diagonal saves most records next to lamps in the "
+                        "fog, docs/cache.md §12)")
     c.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
                    help="path-trace the fog that surfaces' bounce rays cross instead of taking "
                         "its multiple scattering from the cache where the cache covers it "

@@ -124,12 +124,12 @@ def _annotations():
             description="With Direct single scattering: lamp samples per camera ray and "
                         "lamp. More give smoother light shafts at a cost per sample"),
         "near_light_direct": BoolProperty(
-            name="Sample Lamps Up Close", default=True,
+            name="Sample Lamps Up Close", default=False,
             description="With Cache single scattering: right next to a lamp's surface, "
                         "sample the lamps instead of using cache records. Records there "
                         "would have to be tiny (no record may reach through a lamp), so "
-                        "this saves most of them and renders the glow around lamps "
-                        "more accurately"),
+                        "this saves most of them; it may take longer to place the "
+                        "others (docs/cache.md section 12)"),
         "near_light": FloatProperty(
             name="Up to", default=0.0, min=0.0, max=100.0, soft_max=2.0,
             subtype='DISTANCE', unit='LENGTH', precision=3,

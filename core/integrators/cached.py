@@ -20,7 +20,11 @@ box filter, as the path tracer's) is split at a distance t_tail:
   ("VolumeMultiple"), except the single scattering of point and spot
   lights, which is not cached but estimated along the same part of the ray
   by one equiangular sample per ray and light (`_DirectLights`: it is
-  singular at the light, 1/d², and a spot cone's edge cuts it);
+  singular at the light, 1/d², and a spot cone's edge cuts it), and the
+  single scattering at points closer than `near_light` to an area or
+  sphere light's surface, where no single record may reach
+  (`placement.near_lights`): those take NEAR_LIGHT_SAMPLES light samples
+  each (`nee.single_scattering`) instead of the single cache;
 - from t_tail on, the path tracer itself (`path_tracer._Tracer.trace`)
   traces the rest of the camera path from the point o + t_tail d, with its
   throughput multiplied by T(0, t_tail): a surface hit by the camera ray
