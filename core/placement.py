@@ -765,8 +765,9 @@ class Placer:
         if not len(x):
             return added
         never = {k: np.zeros(len(x), bool) for k in self.active}
-        if self._near_light("single") is not None and "single" in never:
-            never["single"] = self._near_light("single")(x)   # the renderer's NEE takes them
+        near = self._near_light("single")
+        if near is not None and "single" in never:
+            never["single"] = near(x)          # the renderer's NEE takes them
             self.stats.near_light_points += int(never["single"].sum())
         pend, scale = {}, {}
         for k in self.active:
