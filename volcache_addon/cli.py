@@ -162,7 +162,8 @@ def build_parser():
                         "lamp's surface sample the lamps instead of looking the cache up, and "
                         "get no records (default: 0, off: the paper's cache everywhere; about "
                         "1%% of the scene's diagonal saves most records next to lamps in the "
-                        "fog, docs/cache.md §12)")
+                        "fog, but may slow placement and darken the fog just outside; "
+                        "docs/cache.md §12)")
     c.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
                    help="path-trace the fog that surfaces' bounce rays cross instead of taking "
                         "its multiple scattering from the cache where the cache covers it "

@@ -128,8 +128,9 @@ def _annotations():
             description="With Cache single scattering: right next to a lamp's surface, "
                         "sample the lamps instead of using cache records. Records there "
                         "would have to be tiny (no record may reach through a lamp), so "
-                        "this saves most of them; it may take longer to place the "
-                        "others (docs/cache.md section 12)"),
+                        "this saves most of them, but it may take longer to place the "
+                        "others, and a wide shell can darken the fog just outside it "
+                        "(docs/cache.md section 12)"),
         "near_light": FloatProperty(
             name="Up to", default=0.0, min=0.0, max=100.0, soft_max=2.0,
             subtype='DISTANCE', unit='LENGTH', precision=3,
