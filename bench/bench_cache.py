@@ -455,6 +455,11 @@ def main(argv=None):
     ap.add_argument("--near-light", type=float, default=None,
                     help="single cache: NEE instead of records this close to a light, in "
                          "metres (RenderSettings.near_light; default 0: off)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run the cache runs N times, round after round (A B A B: this host's "
+                         "speed drifts), and keep each run's fastest wall-clock and CPU time; "
+                         "records and errors are the same in every round (a fixed seed); "
+                         "equal-time peers run in the first round only")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),
@@ -554,7 +559,9 @@ def main(argv=None):
                       f"{cols(row['errors'])}", flush=True)
             dump()
 
-        for method, (es, em), max_ratio in runs:
+        done = {}    # (method, eps, max_ratio) -> its row, for --repeat's later rounds
+        for rnd, (method, (es, em), max_ratio) in ((i // len(runs), r) for i, r in
+                                                     enumerate(runs * max(1, args.repeat))):
             extra = {} if max_ratio is None else {"max_ratio": max_ratio}
             if args.march_stride is not None:
                 extra["march_stride"] = args.march_stride
@@ -574,6 +581,22 @@ def main(argv=None):
             sec, cpu = time.perf_counter() - t, time.process_time() - c
             steal = _steal_since(st0)
             st = r.stats
+            key = (method, es, em, max_ratio)
+            if key in done:     # a later round: the same records and errors, new seconds
+                first = done[key]
+                if st["records"] != first["records"]:
+                    print(f"  (round {rnd + 1} placed {st['records']}, not {first['records']}: "
+                          "the runs are not the same work)", flush=True)
+                first["seconds_all"].append(sec)
+                first["cpu_seconds_all"].append(cpu)
+                first["seconds"] = min(first["seconds_all"])
+                first["cpu_seconds"] = min(first["cpu_seconds_all"])
+                print(f"{_label(first):<34} {sec:7.1f} (round {rnd + 1}; fastest "
+                      f"{first['seconds']:.1f} s, CPU {cpu:.0f} s, fastest "
+                      f"{first['cpu_seconds']:.0f} s" + (f", steal {100 * steal:.0f}%" if steal
+                                                        else "") + ")", flush=True)
+                dump()
+                continue
             row = dict(base, method=method, eps=[es, em], spp=args.spp, max_ratio=max_ratio,
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
@@ -584,6 +607,9 @@ def main(argv=None):
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),
                        cache_queries=st["cache_queries"], errors=measure(_ours(r.layers)))
+            if args.repeat > 1:
+                row.update(seconds_all=[sec], cpu_seconds_all=[cpu])
+            done[key] = row
             rows.append(row)
             scene_rows.append(row)
             if method in ("cache2-aniso", "cache1") and method not in seen:
