@@ -273,7 +273,7 @@ def resolve_params(scene, settings, width, height):
     else:
         r_cap = {k: r_max for k in eps}
     r_cap = {k: float(min(max(v, r_min), r_max)) for k, v in r_cap.items()}
-    near = getattr(settings, "near_light", None)
+    near = getattr(settings, "near_light", 0.0)     # RenderSettings' default: off
     near = NEAR_LIGHT * diag if near is None else float(near)
     return CacheParams(method=method, metric=metric, anisotropic=aniso, eps_user=eps_user,
                        eps=eps, r_min=r_min, r_max=r_max, r_check=r_check, r_cap=r_cap,
@@ -394,15 +394,9 @@ def _near_bound(x, centre, r):
 
 def near_lights(scene, x, distance):
     """Per point: closer than `distance` to the surface of a light rays pass
-    through (`light_distances`). There the single cache has no records: the
-    renderer takes the single scattering by next-event estimation instead
-    (`nee.single_scattering`), as it does for point and spot lights
-    everywhere. A record there could only be as large as its distance to the
-    light (`clip_at_lights`), so the shell would be tiled with ever smaller
-    records (statues at 200x150, ε 0.5: 1,402 of 1,718 single records were
-    sized by the clip, most within 0.5 m of the key light), while light
-    sampling a point near an area light is nearly noise-free (the light fills
-    much of the sampled solid angle). distance <= 0: no point is near."""
+    through (`light_distances`): the single cache's near-light shell, which
+    gets no records (module docstring, "Near lights"). distance <= 0: no
+    point is near."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
     if not distance > 0:
         return np.zeros(len(x), bool)
