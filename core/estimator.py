@@ -150,6 +150,10 @@ class EstimatorSettings:
     exp_share: share of the strata drawn from the exponential in σ_t;
     medium_mode: "volume-cv" (default), "patch-cv" or "naive";
     derivatives: False skips the proxy and the baseline (value only);
+    proxy: False skips the occlusion-aware derivatives (the triangulated proxy
+      and the medium's cells) and keeps the Jarosz 2008 baseline and the
+      delta lights' closed forms: what cache1 uses, so that the baseline
+      does not pay for cache2's Hessians in a timed comparison;
     multiple: False skips the multiple-scattering cache (left at zero);
     batch: march points per batch (memory bound)."""
 
@@ -162,6 +166,7 @@ class EstimatorSettings:
     exp_share: float = 0.5
     medium_mode: str = "volume-cv"
     derivatives: bool = True
+    proxy: bool = True
     multiple: bool = True
     batch: int = 1 << 19
     threads: int = 0
@@ -856,10 +861,9 @@ class RecordEstimator:
         sig = self.sigma_t
         pref = self.sigma_s * INV_4PI
         w = self.grid.weights
-        tri = self.gconst["tri"]
         rg = self.gconst["radial"]
         cstats = {}
-        d, hit, t_s, T_s, n_f, m_end = b.d, b.hit, b.t_s, b.T_s, b.n_f, b.m_end
+        d, hit, t_s, T_s, n_f = b.d, b.hit, b.t_s, b.T_s, b.n_f
         t_e, fin_e, Le, T_e, n_e, dg, dh = b.t_e, b.fin_e, b.Le, b.T_e, b.n_e, b.dg, b.dh
         source, mult, x0, R = b.source, b.mult, b.x0, b.R
         stats = {"triangles": 0}
@@ -869,14 +873,18 @@ class RecordEstimator:
         # no emitter on the grid rays (distant lights only): the emitters'
         # vertex set is the surfaces' (the same far vertices)
         memo = {} if mult and not fin_e.any() else None
-        outs, ntri = proxy.end_triangles(
-            rg, te_pos.reshape(P, N), [(Le.reshape(P, N, 3), T_e.reshape(P, N, 3), sig, "T")],
-            far_e.reshape(P, N), stats=cstats, memo=memo)
-        _, g, h = outs[0]
-        stats["triangles"] += ntri
-        g, h = proxy.to_world(R, g, h)
-        single.grad[:] = pref[None, :, None] * g + dg
-        single.hess[:] = pref[None, :, None, None] * h + dh
+        if s.proxy:
+            outs, ntri = proxy.end_triangles(
+                rg, te_pos.reshape(P, N), [(Le.reshape(P, N, 3), T_e.reshape(P, N, 3), sig, "T")],
+                far_e.reshape(P, N), stats=cstats, memo=memo)
+            _, g, h = outs[0]
+            stats["triangles"] += ntri
+            g, h = proxy.to_world(R, g, h)
+            single.grad[:] = pref[None, :, None] * g + dg
+            single.hess[:] = pref[None, :, None, None] * h + dh
+        else:                      # the delta lights' closed forms only
+            single.grad[:] = dg
+            single.hess[:] = dh
         # baseline, single: emitter samples with their vertex fixed
         if fin_e.any():
             C = np.tile(w, P)[:, None] * T_e * Le                                # (P*N, 3)
@@ -886,46 +894,15 @@ class RecordEstimator:
             single.baseline_grad[:] = dg
 
         if mult:
-            tk, mu, Tk, live, TJ, Jw, keep, pk_, Lr = (b.tk, b.mu, b.Tk, b.live, b.TJ, b.Jw,
-                                                        b.keep, b.pk_, b.Lr)
+            tk, mu, TJ, Lr = b.tk, b.mu, b.TJ, b.Lr
             # multiple: surfaces, and (where the medium ends at the surface
             # hits, a world medium) the medium's moving-frame term on the
             # same triangles
-            c = (np.asarray(source(x0), np.float64).reshape(P, 3) if source is not None
-                 else single.L + multiple.L)
             ts_pos = np.where(hit, t_s, self.far)
-            layers = [(Lr.reshape(P, N, 3), T_s.reshape(P, N, 3), sig, "T")]
-            g_part = None
-            shared = False
-            if s.medium_mode != "naive":
-                # where every ray's medium ends at its surface hit (or both
-                # escape: a world medium) the medium's end points are the
-                # surface vertices, and the moving-frame term shares their
-                # triangles; otherwise (container exits) it gets its own set
-                hlayer, hscale = self._h_layer(c, N)
-                shared = bool(((m_end == ts_pos) | (~hit & ~np.isfinite(m_end))).all())
-                if shared:
-                    layers.append(hlayer)
-            outs, ntri = proxy.end_triangles(rg, ts_pos.reshape(P, N), layers,
-                                             (~hit).reshape(P, N), stats=cstats, memo=memo)
-            stats["triangles"] += ntri
-            _, mg, mh = outs[0]
-            mg, mh = pref[None, :, None] * mg, pref[None, :, None, None] * mh
-            if s.medium_mode != "naive":
-                if shared:
-                    g_part = outs[1]
-                else:
-                    fin = np.isfinite(m_end).reshape(P, N)
-                    tm = self._medium_ends(m_end)
-                    (g_part,), n2 = proxy.end_triangles(rg, tm.reshape(P, N), [hlayer], ~fin,
-                                                        stats=cstats)
-                    stats["triangles"] += n2
-                g_part = hscale(g_part)
-            # multiple, medium
-            gm, hm, ntri = self._medium_derivs(tk, mu, Tk, live, Jw, keep, pk_, b.kept, c,
-                                               m_end, cstats, g_part=g_part)
-            stats["triangles"] += ntri
-            multiple.grad[:], multiple.hess[:] = proxy.to_world(R, mg + gm, mh + hm)
+            if s.proxy:
+                c = (np.asarray(source(x0), np.float64).reshape(P, 3) if source is not None
+                     else single.L + multiple.L)
+                self._multiple_proxy(b, c, ts_pos, multiple, cstats, stats, memo)
             # baseline, multiple: surface samples + march samples (strata >= 1)
             C = np.tile(w, P)[:, None] * T_s * Lr
             bg = _baseline_surface(C, d, ts_pos, n_f, sig, hit, P, zero_outside=True)
@@ -941,6 +918,49 @@ class RecordEstimator:
             multiple.baseline_grad[:] = (bg + bm) * pref[None, :, None]
         stats["clamped"] = cstats.get("clamped", 0)
         return stats
+
+    def _multiple_proxy(self, b, c, ts_pos, multiple, cstats, stats, memo):
+        """The multiple cache's occlusion-aware ∇ and H (fills `multiple` in
+        place): the surfaces' end triangles, the medium's moving-frame term
+        and its march cells, with the control variate c (P, 3)."""
+        s = self.settings
+        P, N = len(b.x0), self.grid.n_dirs
+        sig, pref, rg = self.sigma_t, self.sigma_s * INV_4PI, self.gconst["radial"]
+        hit, m_end, R = b.hit, b.m_end, b.R
+        tk, mu, Tk, live, Jw, keep, pk_, Lr, T_s = (b.tk, b.mu, b.Tk, b.live, b.Jw, b.keep,
+                                                     b.pk_, b.Lr, b.T_s)
+        layers = [(Lr.reshape(P, N, 3), T_s.reshape(P, N, 3), sig, "T")]
+        g_part = None
+        shared = False
+        if s.medium_mode != "naive":
+            # where every ray's medium ends at its surface hit (or both
+            # escape: a world medium) the medium's end points are the
+            # surface vertices, and the moving-frame term shares their
+            # triangles; otherwise (container exits) it gets its own set
+            hlayer, hscale = self._h_layer(c, N)
+            shared = bool(((m_end == ts_pos) | (~hit & ~np.isfinite(m_end))).all())
+            if shared:
+                layers.append(hlayer)
+        outs, ntri = proxy.end_triangles(rg, ts_pos.reshape(P, N), layers,
+                                         (~hit).reshape(P, N), stats=cstats, memo=memo)
+        stats["triangles"] += ntri
+        _, mg, mh = outs[0]
+        mg, mh = pref[None, :, None] * mg, pref[None, :, None, None] * mh
+        if s.medium_mode != "naive":
+            if shared:
+                g_part = outs[1]
+            else:
+                fin = np.isfinite(m_end).reshape(P, N)
+                tm = self._medium_ends(m_end)
+                (g_part,), n2 = proxy.end_triangles(rg, tm.reshape(P, N), [hlayer], ~fin,
+                                                    stats=cstats)
+                stats["triangles"] += n2
+            g_part = hscale(g_part)
+        # multiple, medium
+        gm, hm, ntri = self._medium_derivs(tk, mu, Tk, live, Jw, keep, pk_, b.kept, c,
+                                           m_end, cstats, g_part=g_part)
+        stats["triangles"] += ntri
+        multiple.grad[:], multiple.hess[:] = proxy.to_world(R, mg + gm, mh + hm)
 
     # ------------------------------------------------------------------ pieces
     def _nee_value(self, x0, rng, stats):

@@ -650,8 +650,11 @@ class Placer:
         self.ladder = params.ladder()
         self.k_rmin = int(np.nonzero(self.ladder >= params.r_min * (1 - 1e-12))[0].max())
         if estimators is None:
+            # cache1 extrapolates with the Jarosz gradient and sizes regions
+            # by it: the occlusion-aware proxy would be work it never uses
             common = dict(directions=params.directions, steps=params.steps,
-                          light_samples=params.light_samples, threads=params.threads)
+                          light_samples=params.light_samples, threads=params.threads,
+                          proxy=params.metric != "first-order")
             full = RecordEstimator(scene, EstimatorSettings(**common), caster=caster, geom=geom)
             single = RecordEstimator(scene, EstimatorSettings(multiple=False, **common),
                                      caster=caster, geom=geom)

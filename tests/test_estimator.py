@@ -469,11 +469,17 @@ def test_march_plan_is_unbiased():
         assert abs(est.mean() / exact - 1) < 4 * est.std() / np.sqrt(len(est)) / exact + 1e-3
 
 
-def test_derivatives_do_not_change_values_and_shapes():
+def _boxed_lamp(*more_lights):
+    """A box occluder over a floor under the 2x2 lamp, three points (lit,
+    lit, umbra) and small estimator settings."""
     tris = np.concatenate([box(BOX_LO, BOX_HI), quad([0, 0, -1], [4, 0, 0], [0, 4, 0])])
-    sc = world(0.2, tris, [AreaLight(radiance=[3, 2, 1], **LIGHT_2x2)], albedo=0.6)
+    sc = world(0.2, tris, [AreaLight(radiance=[3, 2, 1], **LIGHT_2x2), *more_lights], albedo=0.6)
     pts = np.array([[0.5, 0.2, 0.4], [1.5, -1.0, 0.0], [0.0, 0.0, 0.8]])
-    s = dict(directions=256, steps=4, light_samples=8)
+    return sc, tris, pts, dict(directions=256, steps=4, light_samples=8)
+
+
+def test_derivatives_do_not_change_values_and_shapes():
+    sc, tris, pts, s = _boxed_lamp()
     a = RecordEstimator(sc, EstimatorSettings(**s)).estimate(pts, seed=5)
     b = RecordEstimator(sc, EstimatorSettings(derivatives=False, **s)).estimate(pts, seed=5)
     for cache in ("single", "multiple"):
@@ -492,6 +498,28 @@ def test_derivatives_do_not_change_values_and_shapes():
     assert np.array_equal(c.multiple.L, np.zeros((3, 3)))
     assert np.allclose(c.single.L, a.single.L)
 
+
+
+def test_baseline_without_the_proxy_is_the_same_baseline():
+    """proxy=False (what cache1 asks for) skips the occlusion-aware
+    derivatives only: the values and the Jarosz gradient are those of the
+    full estimate, bit for bit, and ∇L, HL keep just the delta lights'
+    closed forms (a point light here, so they are not all zero)."""
+    sc, _, pts, s = _boxed_lamp(PointLight(position=[1.5, 1.5, 1.5], intensity=[5, 5, 5]))
+    full = RecordEstimator(sc, EstimatorSettings(**s)).estimate(pts, seed=5)
+    base = RecordEstimator(sc, EstimatorSettings(proxy=False, **s)).estimate(pts, seed=5)
+    for cache in ("single", "multiple"):
+        a, b = getattr(full, cache), getattr(base, cache)
+        assert np.array_equal(a.L, b.L)
+        assert np.array_equal(a.baseline_grad, b.baseline_grad)
+        assert np.abs(a.grad - b.grad).max() > 0          # the proxy's part is gone
+    # the single cache's ∇L and HL: the point light's closed forms, nothing else
+    delta = RecordEstimator(sc, EstimatorSettings(**s))
+    from volcache.core.estimator import delta_lights
+    _, dg, dh, _ = delta_lights(pts, delta.lights, delta.caster, delta.geom)
+    assert np.abs(dg).max() > 0
+    assert np.array_equal(base.single.grad, dg) and np.array_equal(base.single.hess, dh)
+    assert not base.multiple.grad.any() and not base.multiple.hess.any()
 
 def test_patch_sums_match_differences_of_their_own_function():
     """proxy.patch_sum's factored product rule against central differences of

@@ -337,6 +337,32 @@ def test_no_single_records_next_to_a_light():
     assert len(pl.rec["single"]) < len(off.rec["single"])
 
 
+def test_cache1_skips_the_proxy_and_places_the_same_records():
+    """cache1 sizes and extrapolates with the Jarosz gradient only: its
+    estimators skip the occlusion-aware proxy (so a timed comparison does not
+    charge the baseline for cache2's Hessians), and its records are those an
+    estimator with the proxy gives, bit for bit. cache2 keeps the proxy."""
+    from volcache.core.estimator import EstimatorSettings, RecordEstimator
+    sc = lamp_box()
+    x = medium_points(sc, 1500)
+    lean = placer_for(sc, method="cache1")
+    assert not lean.est_full.settings.proxy and not lean.est_single.settings.proxy
+    assert placer_for(sc).est_full.settings.proxy
+    p = lean.params
+    common = dict(directions=p.directions, steps=p.steps, light_samples=p.light_samples)
+    caster = lean.est_full.caster
+    ests = tuple(RecordEstimator(sc, EstimatorSettings(multiple=m, **common), caster=caster,
+                                 geom=lean.geom) for m in (True, False))
+    full = Placer(sc, p, lean.est_full.caster, lean.geom, seed=0, estimators=ests)
+    lean.cover(x)
+    full.cover(x)
+    for k in CACHES:
+        a, b = lean.rec[k], full.rec[k]
+        assert len(a) > 0
+        for name in ("position", "L", "grad", "axes", "radii"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (k, name)
+
+
 def test_loaded_records_are_reused():
     sc = lamp_box()
     x = medium_points(sc, 800)
