@@ -750,10 +750,12 @@ class Placer:
         return order[srt], CacheEstimate(**{n: v[srt] for n, v in cat.items()})
 
     # ------------------------------------------------------------------ public
-    def cover(self, points, cancel=None):
+    def cover(self, points, cancel=None, only=None):
         """Place records until every point (n, 3) is covered by both caches
-        (the points must lie in the medium). Returns the number of new records
-        per cache."""
+        (the points must lie in the medium). only: {cache: mask (n,)}, the
+        points that cache must cover (default all; the renderer looks the
+        multiple cache up at a share of the march points). Returns the
+        number of new records per cache."""
         from .estimator import CacheEstimate
         x = np.asarray(points, np.float64).reshape(-1, 3)
         call = self.stats.calls
@@ -762,10 +764,14 @@ class Placer:
         if not len(x):
             return added
         never = {k: np.zeros(len(x), bool) for k in self.active}
+        for k, mask in (only or {}).items():
+            if k in never:
+                never[k] = ~np.asarray(mask, bool).reshape(len(x))
         near = self._near_light("single")
         if near is not None and "single" in never:
-            never["single"] = near(x)          # the renderer's NEE takes them
-            self.stats.near_light_points += int(never["single"].sum())
+            shell = near(x)                    # the renderer's NEE takes them
+            self.stats.near_light_points += int((shell & ~never["single"]).sum())
+            never["single"] |= shell
         pend, scale = {}, {}
         for k in self.active:
             cand = np.flatnonzero(~never[k])

@@ -52,8 +52,9 @@ def assert_means_match(res, pt, layers):
 # --------------------------------------------------------------------------- limits
 
 def test_record_free_setting_gives_the_path_tracers_answer():
-    """radius_min = radius_max = 1e-4: every march point gets a record of its
-    own (no interpolation), so the cache renders the estimator's unbiased
+    """radius_min = radius_max = 1e-4: every march point gets a single record
+    of its own, and every point that looks the multiple cache up (every 4th
+    step) a multiple one (no interpolation), so the cache renders the estimator's unbiased
     values along the rays, and surfaces are path traced: every layer matches
     the path tracer within noise (two seeds each, image means). Four tails
     per camera sample: with one, the Surface layer's fireflies scatter its
@@ -64,7 +65,9 @@ def test_record_free_setting_gives_the_path_tracers_answer():
            for s in (1, 2)]
     for r in res:
         st = r.stats
-        assert st["records"]["single"] == st["records"]["multiple"] == st["march_points"]
+        assert st["records"]["single"] == st["march_points"]
+        looked_up = st["render_lookups_per_cache"]["multiple"]
+        assert st["records"]["multiple"] == looked_up < st["march_points"] / 3
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Surface", "Combined"))
 
@@ -443,7 +446,8 @@ def test_place_records_gives_the_renders_records(tmp_path):
 
 def test_later_sweeps_offer_only_points_of_shrunk_regions():
     """A placement sweep after the first re-offers only the points inside
-    regions the neighbour check shrank (cached._Shrunk); the records must be
+    regions the neighbour check shrank (cached._Shrunk), and marches only
+    the batches whose pixel rows those regions reach; the records must be
     exactly those of sweeps over every point, with fewer coverage queries."""
     from volcache.core.integrators import cached
     from volcache.volcache_addon.blend_io import load_blend
@@ -454,10 +458,13 @@ def test_later_sweeps_offer_only_points_of_shrunk_regions():
         ses = cached._Session(sc, s, None)
         try:
             runs.append((ses.place(None, every_point=every), ses.sweeps,
-                         ses.placer.stats.coverage_queries, ses.placer.stats.shrunk_old))
+                         ses.placer.stats.coverage_queries, ses.placer.stats.shrunk_old,
+                         ses.skipped, ses.n_points))
         finally:
             ses.close()
-    (fil, sw_f, q_f, sh_f), (ref, sw_r, q_r, sh_r) = runs
+    (fil, sw_f, q_f, sh_f, skip_f, n_f), (ref, sw_r, q_r, sh_r, skip_r, n_r) = runs
+    # batches whose pixel rows no shrunk region reaches are not even marched
+    assert skip_r == 0 < skip_f and n_f == n_r
     assert sw_r >= 2 and sh_r > 0, "the scene must make the neighbour check sweep again"
     assert (sw_f, sh_f) == (sw_r, sh_r)
     for k in CACHES:

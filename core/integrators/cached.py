@@ -84,7 +84,7 @@ its lookups that found no record (0 after a complete placement). The
 multiple cache is looked up at every k_m-th point of a ray's march, k_m =
 MULTIPLE_EVERY // march stride (weight k_m, from a start the pixel's samples
 take in turn): it varies slowly, and its lookups cost more (its larger
-regions overlap more).
+regions overlap more). Placement offers it those points only.
 
 Stats: record counts per cache (loaded, new, total), placing vs rendering
 time, cache queries (render lookups and placement coverage queries),
@@ -106,6 +106,7 @@ from ..nee import single_scattering
 from ..placement import CACHES, Placer, near_lights, resolve_params
 from ..render import RenderResult
 from ..sampling import PixelStrata, dot, pixel_offsets
+from ..silhouettes import pixel_boxes
 from .path_tracer import PASS_SPP, PROGRESS_EVERY, _geometry, _Tracer
 
 STEPS_PER_DIAGONAL = 64    # default march step: diag / 64 ...
@@ -422,15 +423,21 @@ class _Shrunk:
     shrank since this object was made (radii only ever shrink, so the first
     radii seen bound every later region of a record)."""
 
-    def __init__(self, placer, bounds=None, pool=None):
+    def __init__(self, placer, bounds=None, pool=None, camera=None, size=None):
         """bounds: the box of the coverage grids that answer `inside` for
-        most points (core/coverage_grid.py); pool: threads to split it on."""
+        most points (core/coverage_grid.py); pool: threads to split it on;
+        camera and size (W, H): also keep the regions' pixel boxes
+        (`silhouettes.pixel_boxes`), so that `pixel_mask` can tell the
+        camera rays none of them can reach."""
         self.placer = placer
         self.bounds, self.pool = bounds, pool
+        self.camera, self.size = camera, size
         self.radii = {k: placer.rec[k].radii.copy() for k in CACHES}
         self.seen = {k: np.zeros(len(placer.rec[k]), bool) for k in CACHES}
         self.n_shrunk = placer.stats.shrunk_old
         self.index = {}
+        self.boxes = []         # pixel boxes of the regions, one array per update
+        self._mask = (0, None)  # (boxes it was painted from, mask)
 
     def update(self):
         """After each placement call: note the records that shrank and the
@@ -449,9 +456,31 @@ class _Shrunk:
                     if k not in self.index:
                         self.index[k] = CacheIndex(grid_bounds=self.bounds)
                     self.index[k].add(rec.position[new], rec.axes[new], r0[new])
+                    if self.camera is not None:
+                        self.boxes.append(pixel_boxes(self.camera, *self.size,
+                                                      rec.position[new], rec.axes[new], r0[new]))
             if len(rec) > n:
                 self.radii[k] = np.concatenate([r0, rec.radii[n:]])
                 self.seen[k] = np.concatenate([self.seen[k], np.zeros(len(rec) - n, bool)])
+
+    def pixel_mask(self):
+        """(W H,) bool: the pixels some region's box holds (needs the
+        camera and size). Safe to call while another thread updates."""
+        boxes = list(self.boxes)
+        n, mask = self._mask
+        if mask is None or n != len(boxes):
+            W, H = self.size
+            b = np.concatenate(boxes) if boxes else np.zeros((0, 4), np.int64)
+            b = b[(b[:, 0] <= b[:, 1]) & (b[:, 2] <= b[:, 3])]
+            # paint the boxes with a 2-D difference array
+            acc = np.zeros((H + 1, W + 1), np.int64)
+            np.add.at(acc, (b[:, 2], b[:, 0]), 1)
+            np.add.at(acc, (b[:, 2], b[:, 1] + 1), -1)
+            np.add.at(acc, (b[:, 3] + 1, b[:, 0]), -1)
+            np.add.at(acc, (b[:, 3] + 1, b[:, 1] + 1), 1)
+            mask = (acc.cumsum(axis=0).cumsum(axis=1)[:H, :W] > 0).ravel()
+            self._mask = (len(boxes), mask)
+        return mask
 
     def inside(self, x):
         out = np.zeros(len(x), bool)
@@ -536,7 +565,7 @@ class _Session:
                              single_filter=self.direct.strip if self.direct and not direct
                              else None, pool=self.pool, cache_single=not direct)
         self.t_place = self.t_render = 0.0
-        self.sweeps = self.n_points = 0
+        self.sweeps = self.n_points = self.skipped = 0
 
     def close(self):
         if self.pool is not None:
@@ -570,27 +599,59 @@ class _Session:
         t0 = time.perf_counter()
         placer, plan = self.placer, self.plan
         self.report(0.0, "placing records")
-        shrunk_args = (placer, placer.scene.bounds(), placer.pool)
+        shrunk_args = (placer, placer.scene.bounds(), placer.pool, self.scene.camera,
+                       (self.W, self.H))
         shrunk_now = _Shrunk(*shrunk_args)
         shrunk_before = None
         # the next batch's camera rays and march points are made on a thread
         # of their own while this one's are covered
         ahead = ThreadPoolExecutor(1, thread_name_prefix="volcache-march") if self.pool else None
 
+        def reached(i):
+            """A later sweep: whether a region that shrank can reach the
+            pixels of batch i (else none of its points is offered, and the
+            batch need not be marched)."""
+            if shrunk_before is None or every_point:
+                return True
+            pass_i, m, b_i, s0, s1 = plan[i]
+            p0, p1 = s0 // m, (s1 - 1) // m + 1
+            return bool(shrunk_before.pixel_mask()[p0:p1].any()
+                        or shrunk_now.pixel_mask()[p0:p1].any())
+
         def march(i, stop):
+            if not reached(i):
+                return None
             pass_i, m, b_i, s0, s1 = plan[i]
             return self.marcher.batch(pass_i, b_i, s0, s1, m)
+        nothing = np.zeros((0, 3))
         try:
             while True:
                 self.sweeps += 1
                 shrunk = placer.stats.shrunk_old
-                self.n_points = 0
                 for i, mb in ordered(len(plan), march, ahead, cancel):
-                    self.n_points += len(mb.x)
+                    if mb is None and reached(i):      # a region shrank since
+                        mb = march(i, None)
+                    if mb is None:
+                        # no point offered; the call still counts (its seeds do)
+                        self.skipped += 1
+                        placer.cover(nothing, cancel)
+                        self.report((i + 1) / len(plan), "placing records")
+                        continue
+                    if self.sweeps == 1:
+                        self.n_points += len(mb.x)
                     x = mb.x
+                    # the multiple cache only where the render looks it up
+                    look_m = self._multiple_share(mb, plan[i][0])
                     if shrunk_before is not None and not every_point:
-                        x = x[shrunk_before.inside(x) | shrunk_now.inside(x)]
-                    placer.cover(x, cancel)   # called for every batch: its seeds count calls
+                        # only points whose pixel a shrunk region's box holds
+                        # can be inside one
+                        pm = shrunk_before.pixel_mask() | shrunk_now.pixel_mask()
+                        sel = np.flatnonzero(pm[mb.pixel[mb.ray]])
+                        xs = x[sel]
+                        sel = sel[shrunk_before.inside(xs) | shrunk_now.inside(xs)]
+                        x, look_m = x[sel], look_m[sel]
+                    # called for every batch: its seeds count calls
+                    placer.cover(x, cancel, only={"multiple": look_m})
                     shrunk_now.update()
                     self.report((i + 1) / len(plan), "placing records")
                 if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
@@ -686,10 +747,8 @@ class _Session:
         out.near_light_points = out.near_light_rays = 0
         acc = PathAccumulator(N)
         if len(mb.x):
-            # the multiple cache is smooth: it is looked up at every
-            # MULTIPLE_EVERY-th step of the march (docs/cache.md §4)
-            km = max(1, MULTIPLE_EVERY // self.stride)
-            sel = np.nonzero(self.marcher.every(mb, pass_i, km))[0]
+            km = self._multiple_every()
+            sel = np.nonzero(self._multiple_share(mb, pass_i))[0]
             for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
                 if k not in self.placer.active:
                     continue
@@ -739,6 +798,16 @@ class _Session:
         out.rays, out.shadow_rays = tracer.rays, tracer.shadow_rays
         out.bounce_lookups = tracer.cache_lookups
         return out
+
+    def _multiple_every(self):
+        """k_m: the multiple cache is smooth, so the render looks it up at
+        every k_m-th step of the march (weight k_m, docs/cache.md §4)."""
+        return max(1, MULTIPLE_EVERY // self.stride)
+
+    def _multiple_share(self, mb, pass_i):
+        """The march points of a batch that look the multiple cache up (the
+        same mask in placement and in the render)."""
+        return self.marcher.every(mb, pass_i, self._multiple_every())
 
     def _single_near_lights(self, pts, pass_i, b_i, cache, out):
         """The single scattering at march points: from the cache, except
@@ -810,6 +879,7 @@ class _Session:
             "placement_coverage_queries": ps.coverage_queries,
             "march_points": self.n_points,
             "placement_sweeps": self.sweeps,
+            "placement_batches_skipped": self.skipped,
             "uncovered_lookups": getattr(self, "uncovered", 0),
             "march_step": self.step,
             "march_stride": self.stride,
