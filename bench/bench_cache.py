@@ -461,6 +461,9 @@ def main(argv=None):
                          "records and errors are the same in every round (a fixed seed); "
                          "equal-time peers run in the first round only")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--ref-seed", type=int, default=None,
+                    help="the Cycles reference's seed (default 1000 + --seed); runs of "
+                         "several --seed against one reference set it to 1001")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),
                     help="also write the rows here (default under bench/refs/)")
@@ -507,7 +510,8 @@ def main(argv=None):
                 json.dump(rows, f, indent=1)
 
     for name in args.scenes:
-        halves, rsec = reference(name, scale, args.ref_spp, 1000 + args.seed, args.threads,
+        ref_seed = 1000 + args.seed if args.ref_seed is None else args.ref_seed
+        halves, rsec = reference(name, scale, args.ref_spp, ref_seed, args.threads,
                                  refresh=args.refresh_ref)
         ref = {k: 0.5 * (a + b) for k, (a, b) in halves.items()}
         ref_rmse = {k: float(np.sqrt(np.mean((a - b) ** 2)) / 2) for k, (a, b) in halves.items()}
@@ -536,8 +540,8 @@ def main(argv=None):
             return out
 
         base = dict(scene=name, width=W, height=H, threads=args.threads,
-                    reference=dict(renderer="cycles", spp=args.ref_spp, seconds=rsec,
-                                   own_rmse=ref_rmse))
+                    reference=dict(renderer="cycles", spp=args.ref_spp, seed=ref_seed,
+                                   seconds=rsec, own_rmse=ref_rmse))
         scene_rows, records, seen = [], [], set()
         def peers(sec, with_pt, **tag):
             """Cycles (time_limit) and, with_pt, our path tracer (time_budget)
