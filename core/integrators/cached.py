@@ -69,7 +69,8 @@ the single records (90% of statues' records) removes most of placement.
 Placement (`core/placement.py`) is driven by exactly the march points of the
 render: a first phase generates every batch of camera rays of the render
 (seeded by (seed, pass, batch)) and places records until all their march
-points are covered; the second phase regenerates the same rays and looks
+points are covered (the multiple cache's: those that look it up, below);
+the second phase regenerates the same rays and looks
 the caches up. The cache is therefore complete before the first lookup, so
 a render that loads the cache it saved (and so places nothing) gives the
 same image bit for bit. The cache index is rebuilt once from the final
