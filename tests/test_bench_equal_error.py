@@ -60,3 +60,26 @@ def test_equal_error_stores_ratios_in_the_cache1_rows(bench):
     # volume 0.03 is above every run's (0.01, 0.005): at most the cheapest
     assert cache1["equal_error_volume"]["records_bound"] == "at most "
     assert cache1["equal_error_volume"]["aniso_records"] == pytest.approx(500)
+
+
+def test_seeds_summary_keeps_each_seeds_equal_error(bench):
+    """bench/bench_seeds.py: per run the values of every seed, and per
+    cache1 run the equal-error ratios of each seed (None where no
+    cache2-aniso run reached its RMSE), each from that seed's own runs."""
+    spec = importlib.util.spec_from_file_location("bench_seeds", ROOT / "bench" / "bench_seeds.py")
+    seeds = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(seeds)
+
+    def cache1(records, rmse):
+        return {"method": "cache1", "eps": [0.5, 1.5], "records_total": records, "seconds": 4.0,
+                "errors": {"Combined": [0, 0, 1, rmse], "Volume": [0, 0, 1, rmse]}}
+    rows = []
+    for e1, n1 in ((0.0125, 4000), (0.001, 5000)):      # the second: out of reach
+        runs = [dict(_run(10 / e, e, seconds=0.02 / e), eps=[e, 3 * e]) for e in (0.02, 0.01)]
+        rows.append((f"seed {len(rows) + 1}", runs + [cache1(n1, e1)]))
+    per_run, per_cache1 = seeds.summarise(rows, bench)
+    assert per_run[("cache1", (0.5, 1.5))]["records"] == [4000, 5000]
+    assert per_run[("cache2-aniso", (0.01, 0.03))]["rmse"] == [0.01, 0.01]
+    first, second = per_cache1[(0.5, 1.5)]
+    assert first["records_ratio"] == pytest.approx(0.2) and first["time_ratio"] == pytest.approx(0.4)
+    assert second is None
