@@ -69,13 +69,18 @@ _NO_CELL = -1                   # key of a point outside every level's occupied 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
 
-def ellipsoid_matrices(axes, radii):
-    """The 6 unique entries (xx, yy, zz, xy, xz, yz) of M = A diag(R^-2) A^T, so
-    that d^2 = dx^T M dx is the squared ellipsoid-normalised distance."""
+def ellipsoid_matrix(axes, radii):
+    """M = A diag(R^-2) A^T (n, 3, 3): d^2 = dx^T M dx is the squared
+    ellipsoid-normalised distance."""
     axes = np.asarray(axes, np.float64).reshape(-1, 3, 3)
     radii = np.asarray(radii, np.float64).reshape(-1, 3)
     B = axes / radii[:, None, :]
-    M = np.einsum("nik,njk->nij", B, B)
+    return np.einsum("nik,njk->nij", B, B)
+
+
+def ellipsoid_matrices(axes, radii):
+    """The 6 unique entries (xx, yy, zz, xy, xz, yz) of `ellipsoid_matrix`."""
+    M = ellipsoid_matrix(axes, radii)
     return np.stack([M[:, 0, 0], M[:, 1, 1], M[:, 2, 2], M[:, 0, 1], M[:, 0, 2], M[:, 1, 2]], axis=1)
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cache_index import ellipsoid_matrices
+from .cache_index import ellipsoid_matrix
 
 FRONT_MARGIN = 1e-9   # relative margin of "wholly in front of the camera's plane"
 
@@ -51,10 +51,7 @@ def pixel_boxes(camera, W, H, position, axes, radii):
     f = np.flatnonzero(front)
     if not len(f):
         return boxes
-    m6 = ellipsoid_matrices(axes[f], radii[f])
-    M = np.empty((len(f), 3, 3))
-    for (i, j), col in zip(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), m6.T):
-        M[:, i, j] = M[:, j, i] = col
+    M = ellipsoid_matrix(axes[f], radii[f])
     w = P[None, :] - position[f]
     Mw = np.einsum("nij,nj->ni", M, w)
     k = np.einsum("ni,ni->n", w, Mw)

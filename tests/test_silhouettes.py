@@ -61,7 +61,7 @@ def test_boxes_hold_every_pixel_an_ellipsoid_covers_and_little_more():
 
 
 def test_behind_the_camera_empty_and_around_it_everything():
-    back = -CAM.rotation[:, 2] * -1.0          # the camera's back axis
+    back = CAM.rotation[:, 2]                  # the camera's back axis
     pos = np.array([CAM.position + 3.0 * back,     # behind
                     CAM.position + 0.2 * back,     # straddles the camera's plane
                     CAM.position])                 # holds the camera
