@@ -6,6 +6,10 @@ reference, per sample scene: the paper's comparison table.
     .venv/bin/python bench/bench_cache.py statues --eps 0.25,0.75 0.1,0.3 --tol 0.5,1.5
     .venv/bin/python bench/bench_cache.py statues patio --full --methods none --curve 8,16,32,64
     .venv/bin/python bench/bench_cache.py --plot-json A.json B.json --readme   # redraw, merge
+    .venv/bin/python bench/bench_cache.py statues --full --methods cache2-aniso,cache1 \
+        --eps 0.5,1.5 0.25,0.75 --no-equal-time --seeds 1,2,3 --json bench/refs/eq.json
+        # once per seed (eq_seed1.json ...), all against the one reference of
+        # seed 1001, then bench_seeds.py's equal error seed by seed and means
 
 For each scene:
 1. the reference: Cycles (CPU, box filter of one pixel, no denoising,
@@ -65,6 +69,7 @@ runs minutes apart, its CPU time by about 10%.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import pathlib
@@ -80,6 +85,9 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 SAMPLES = ROOT / "sample_blends"
 REFS = HERE / "refs"
+# where placing's time goes (placement.PlacementStats), kept in each row
+PLACEMENT_FIELDS = ("time_estimating", "time_regions", "time_coverage", "estimated_full",
+                    "estimated_single", "coverage_queries", "estimator_rays")
 FIGURES = ROOT / "docs" / "figures"
 SCENES = ("fog_box", "statues", "patio", "world_fog")
 KEYS = ("Combined", "Volume")
@@ -284,6 +292,8 @@ def _label(row):
         q += f" surface-paths={row['surface_paths']}"
     if row.get("near_light") and row.get("single_scattering") != "direct":
         q += f" near={row['near_light']:.2g}"
+    if row.get("radius_max"):
+        q += f" rmax={row['radius_max']:g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -455,12 +465,19 @@ def main(argv=None):
     ap.add_argument("--near-light", type=float, default=None,
                     help="single cache: NEE instead of records this close to a light, in "
                          "metres (RenderSettings.near_light; default 0: off)")
+    ap.add_argument("--radius-max", type=float, default=None,
+                    help="both caches' largest record radius, in metres (RenderSettings."
+                         "radius_max; default: a tenth of the scene's diagonal)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="run the cache runs N times, round after round (A B A B: this host's "
                          "speed drifts), and keep each run's fastest wall-clock and CPU time; "
                          "records and errors are the same in every round (a fixed seed); "
                          "equal-time peers run in the first round only")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", default=None,
+                    help="comma-separated seeds: the whole run once per seed (each against "
+                         "--ref-seed's reference, default 1001), each seed's rows in "
+                         "JSON_seedN.json, then bench_seeds.py's summary over them")
     ap.add_argument("--ref-seed", type=int, default=None,
                     help="the Cycles reference's seed (default 1000 + --seed); runs of "
                          "several --seed against one reference set it to 1001")
@@ -468,6 +485,8 @@ def main(argv=None):
     ap.add_argument("--json", default=str(REFS / "bench_cache_last.json"),
                     help="also write the rows here (default under bench/refs/)")
     args = ap.parse_args(argv)
+    if args.seeds:
+        return _over_seeds(args, sys.argv[1:] if argv is None else list(argv))
     scale = args.scale or (1.0 if args.full else 0.25)
     if args.plot_json is not None:
         rows = []
@@ -577,6 +596,8 @@ def main(argv=None):
             extra["surface_paths"] = args.surface_paths
             if args.near_light is not None:
                 extra["near_light"] = args.near_light
+            if args.radius_max is not None:
+                extra["radius_max"] = args.radius_max
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -605,12 +626,13 @@ def main(argv=None):
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
-                       near_light=st.get("near_light"),
+                       near_light=st.get("near_light"), radius_max=args.radius_max,
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
                        placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
                        records_total=sum(st["records"].values()),
-                       cache_queries=st["cache_queries"], errors=measure(_ours(r.layers)))
+                       cache_queries=st["cache_queries"], errors=measure(_ours(r.layers)),
+                       placement={k: st["placement"][k] for k in PLACEMENT_FIELDS})
             if args.repeat > 1:
                 row.update(seconds_all=[sec], cpu_seconds_all=[cpu])
             done[key] = row
@@ -658,6 +680,40 @@ def main(argv=None):
                                                                         else sys.argv[1:])))
     return 0
 
+
+def seed_argv(argv, seed, json_path, ref_seed=None):
+    """The argv of one seed's run of --seeds: without --seeds, --seed and
+    --json (and their values), with this seed, its JSON and, unless argv
+    names one, the one reference (--ref-seed 1001) every seed is measured
+    against."""
+    rest, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a.split("=")[0] in ("--seeds", "--seed", "--json"):
+            skip = "=" not in a
+            continue
+        rest.append(a)
+    if ref_seed is None:
+        rest += ["--ref-seed", "1001"]
+    return rest + ["--seed", str(seed), "--json", json_path]
+
+
+def _over_seeds(args, argv):
+    """--seeds: main() once per seed, then bench_seeds.py's summary (equal
+    error seed by seed and the means over the seeds)."""
+    stem = str(pathlib.Path(args.json).with_suffix(""))
+    paths = []
+    for seed in (int(v) for v in args.seeds.split(",") if v):
+        paths.append(f"{stem}_seed{seed}.json")
+        print(f"\n=== seed {seed} ===", flush=True)
+        main(seed_argv(argv, seed, paths[-1], args.ref_seed))
+    spec = importlib.util.spec_from_file_location("bench_seeds", HERE / "bench_seeds.py")
+    seeds_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(seeds_mod)
+    print(f"\n=== over seeds {args.seeds} ===", flush=True)
+    return seeds_mod.main(paths, bench=sys.modules[__name__])
 
 if __name__ == "__main__":
     sys.exit(main())

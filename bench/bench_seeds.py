@@ -63,12 +63,12 @@ def _span(v):
     return f"{np.nanmean(v):.4g} [{np.nanmin(v):.4g}-{np.nanmax(v):.4g}]"
 
 
-def main(argv=None):
+def main(argv=None, bench=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("json", nargs="+", help="bench_cache.py --json files, one per seed")
     a = ap.parse_args(argv)
     runs = [(p, json.load(open(p))) for p in a.json]
-    per_run, per_cache1 = summarise(runs)
+    per_run, per_cache1 = summarise(runs, bench)
     print(f"\nover {len(runs)} seeds: mean [min-max]")
     for (method, eps), f in per_run.items():
         print(f"  {method} {eps[0]:g}/{eps[1]:g}: records {_span(f['records'])}, "
@@ -83,6 +83,7 @@ def main(argv=None):
             if vals:
                 print(f"    {name}: " + " / ".join(f"{v:.2f}" for v in vals)
                       + f", mean {np.nanmean(vals):.2f}")
+    return 0
 
 
 if __name__ == "__main__":

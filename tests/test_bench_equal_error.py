@@ -83,3 +83,14 @@ def test_seeds_summary_keeps_each_seeds_equal_error(bench):
     first, second = per_cache1[(0.5, 1.5)]
     assert first["records_ratio"] == pytest.approx(0.2) and first["time_ratio"] == pytest.approx(0.4)
     assert second is None
+
+
+def test_seeds_runs_each_seed_with_its_own_json_against_one_reference(bench):
+    argv = ["statues", "--full", "--seeds", "1,2", "--json=out/x.json", "--eps", "0.5,1.5"]
+    one = bench.seed_argv(argv, 2, "out/x_seed2.json")
+    assert one == ["statues", "--full", "--eps", "0.5,1.5", "--ref-seed", "1001",
+                   "--seed", "2", "--json", "out/x_seed2.json"]
+    # a --ref-seed given stays, and a --seed given is replaced
+    argv = ["patio", "--seed", "7", "--ref-seed", "1002", "--seeds=3"]
+    one = bench.seed_argv(argv, 3, "y_seed3.json", ref_seed=1002)
+    assert one == ["patio", "--ref-seed", "1002", "--seed", "3", "--json", "y_seed3.json"]
