@@ -715,5 +715,6 @@ def _over_seeds(args, argv):
     print(f"\n=== over seeds {args.seeds} ===", flush=True)
     return seeds_mod.main(paths, bench=sys.modules[__name__])
 
+
 if __name__ == "__main__":
     sys.exit(main())
