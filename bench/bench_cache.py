@@ -294,6 +294,8 @@ def _label(row):
         q += f" near={row['near_light']:.2g}"
     if row.get("radius_max"):
         q += f" rmax={row['radius_max']:g}"
+    if row.get("error_floor") is not None:
+        q += f" floor={row['error_floor']:g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -465,6 +467,9 @@ def main(argv=None):
     ap.add_argument("--near-light", type=float, default=None,
                     help="single cache: NEE instead of records this close to a light, in "
                          "metres (RenderSettings.near_light; default 0: off)")
+    ap.add_argument("--error-floor", type=float, default=None,
+                    help="the metric's luminance floor, a fraction of the cache's mean "
+                         "(RenderSettings.error_floor; default 0.05)")
     ap.add_argument("--radius-max", type=float, default=None,
                     help="both caches' largest record radius, in metres (RenderSettings."
                          "radius_max; default: a tenth of the scene's diagonal)")
@@ -598,6 +603,8 @@ def main(argv=None):
                 extra["near_light"] = args.near_light
             if args.radius_max is not None:
                 extra["radius_max"] = args.radius_max
+            if args.error_floor is not None:
+                extra["error_floor"] = args.error_floor
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -627,6 +634,7 @@ def main(argv=None):
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
                        near_light=st.get("near_light"), radius_max=args.radius_max,
+                       error_floor=args.error_floor,
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
                        placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],
