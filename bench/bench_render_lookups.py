@@ -6,9 +6,9 @@ the rounds show the spread). A script, not a test: prints seconds.
     .venv/bin/python bench/bench_render_lookups.py patio --threads 2 \
         --configs 4096,262144 65536,262144 65536,0 --rounds 2
 
-A configuration is CHUNK,FLOOR: the points per `interpolate` chunk and
-`RENDER_MIN_ENTRIES`, the floor under the render index's entry budget
-(docs/cache.md §4). The default settings are the fastest ones of the README
+A configuration is CHUNK,FLOOR: `RENDER_LOOKUP_CHUNK`, the points per
+`interpolate` chunk and per index query, and `RENDER_MIN_ENTRIES`, the
+floor under the render index's entry budget (docs/cache.md §4). The default settings are the fastest ones of the README
 (direct single scattering, 4 surface paths, stride 4); --paper uses the
 paper's cached single scattering at ε 0.5 / 1.5 instead.
 """
@@ -17,7 +17,6 @@ import pathlib
 import time
 
 import volcache.core.integrators.cached as cached
-import volcache.core.interpolation as interpolation
 from volcache.core.render import RenderSettings, render
 from volcache.volcache_addon.cli import load_scene
 
@@ -29,7 +28,7 @@ def main(argv=None):
     ap.add_argument("scene", nargs="?", default="patio", help="a sample scene's name")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--scale", type=float, default=1.0, help="resolution scale (1: 400x300)")
-    ap.add_argument("--configs", nargs="+", default=["4096,262144", "65536,262144", "65536,0"])
+    ap.add_argument("--configs", nargs="+", default=["4096,262144", "16384,262144", "65536,262144"])
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--paper", action="store_true", help="cached single scattering, ε 0.5 / 1.5")
     a = ap.parse_args(argv)
@@ -40,16 +39,12 @@ def main(argv=None):
     else:
         kw = dict(single_scattering="direct", direct_samples=4, surface_paths=4, march_stride=4,
                   eps_single=0.25, eps_multiple=0.1)
-    defaults = interpolation.interpolate.__defaults__
-    code = interpolation.interpolate.__code__     # defaults cover the last parameters
-    chunk_at = code.co_varnames.index("chunk") - (code.co_argcount - len(defaults))
-    floor0 = cached.RENDER_MIN_ENTRIES
+    chunk0, floor0 = cached.RENDER_LOOKUP_CHUNK, cached.RENDER_MIN_ENTRIES
     try:
         for rnd in range(a.rounds):
-            for chunk, floor in configs:
-                d = list(defaults)
-                d[chunk_at] = chunk
-                interpolation.interpolate.__defaults__ = tuple(d)
+            # alternate the order: the host's speed drifts within a round too
+            for chunk, floor in (configs if rnd % 2 == 0 else configs[::-1]):
+                cached.RENDER_LOOKUP_CHUNK = chunk
                 cached.RENDER_MIN_ENTRIES = floor
                 s = RenderSettings(method="cache2-aniso", directions=256, spp=16, seed=1,
                                    threads=a.threads, resolution_scale=a.scale, **kw)
@@ -59,8 +54,7 @@ def main(argv=None):
                       f"{time.perf_counter() - t:6.2f} s  (placing {st['time_placing']:.2f}, "
                       f"rendering {st['time_rendering']:.2f})", flush=True)
     finally:
-        interpolation.interpolate.__defaults__ = defaults
-        cached.RENDER_MIN_ENTRIES = floor0
+        cached.RENDER_LOOKUP_CHUNK, cached.RENDER_MIN_ENTRIES = chunk0, floor0
     return 0
 
 

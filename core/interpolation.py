@@ -132,14 +132,26 @@ class RadianceCache:
     queries of many points are split among its threads: NumPy releases the
     GIL in their gathers and arithmetic, and each point's sum runs in the
     same order, so the results do not depend on the split.
+
+    `lookup_chunk`: points per `interpolate` chunk (default 4,096, the
+    fastest on one thread). Lookups on several threads at once want larger
+    chunks, with the index's `chunk` as large: each NumPy call holds the
+    GIL to start and end, and handing it between threads costs more than
+    the cache misses of larger temporaries (the renderer's batches,
+    `cached.RENDER_LOOKUP_CHUNK`). Any chunk gives the same result bit for
+    bit: a point's pairs and their order do not depend on it.
     """
 
-    def __init__(self, records=None, weight_kind="smooth", pool=None, **index_options):
+    def __init__(self, records=None, weight_kind="smooth", pool=None, lookup_chunk=1 << 12,
+                 **index_options):
         from .cache_index import CacheIndex
         from .records import Records
         weight(np.zeros(0), weight_kind)
+        if not int(lookup_chunk) >= 1:
+            raise ValueError(f"lookup_chunk must be >= 1, got {lookup_chunk}")
         self.weight_kind = weight_kind
         self.pool = pool
+        self.lookup_chunk = int(lookup_chunk)
         self.records = Records.empty()
         self.index = CacheIndex(**index_options)
         self._cols = None
@@ -178,7 +190,8 @@ class RadianceCache:
         if self._cols is None:
             self._cols = _Columns(self.records)
         return self._split(lambda p: interpolate(self.records, self.index, p, self.weight_kind,
-                                                 _cols=self._cols), points)
+                                                 chunk=self.lookup_chunk, _cols=self._cols),
+                           points)
 
     def covered(self, points):
         """Per point: some record has a positive weight there (`CacheIndex.covered`)."""

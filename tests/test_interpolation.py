@@ -157,6 +157,26 @@ def test_a_thread_pool_splits_lookups_without_changing_them(monkeypatch):
         assert shared.index.stats["queries"] == 2 * len(pts)   # every part counted once
 
 
+
+def test_lookup_chunks_do_not_change_the_result():
+    """The renderer's larger chunks (`lookup_chunk` and the index's `chunk`,
+    cached.RENDER_LOOKUP_CHUNK) give the default's answer bit for bit: a
+    point's pairs, and the order they are summed in, do not depend on
+    which chunk the point falls in."""
+    rng = np.random.default_rng(8)
+    n = 300
+    rec = make(rng.random((n, 3)), rng.random((n, 3)) + 0.5, rng.normal(size=(n, 3, 3)) * 0.3,
+               axes=random_rotations(n, rng), radii=rng.uniform(0.05, 0.3, (n, 3)))
+    pts = rng.random((20000, 3))
+    ref = RadianceCache(rec).lookup(pts)
+    assert ref[2].mean() > 0.9
+    for lookup_chunk, chunk in ((16384, 16384), (777, 8192), (5000, 1000)):
+        got = RadianceCache(rec, lookup_chunk=lookup_chunk, chunk=chunk).lookup(pts)
+        for a, b in zip(ref, got):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="lookup_chunk"):
+        RadianceCache(rec, lookup_chunk=0)
+
 def test_mismatched_index_and_bad_weight():
     rec = make(np.zeros((2, 3)), np.ones((2, 3)), np.zeros((2, 3, 3)), radii=np.ones((2, 3)))
     idx = CacheIndex()

@@ -116,6 +116,7 @@ MAX_POINTS_PER_BATCH = 1 << 20
 MULTIPLE_EVERY = 4         # the multiple cache is looked up at every 4th march step
 MAX_SWEEPS = 4             # placement passes over the render's rays (see phase 1)
 RENDER_MIN_ENTRIES = 1 << 18  # render caches' index: finer cells, fewer candidates per pair (docs/cache.md §4)
+RENDER_LOOKUP_CHUNK = 1 << 14  # render lookups' points per chunk, index queries' too (docs/cache.md §4)
 TAIL_OFFSETS = 8.0         # t_tail = t_hit - 8 ray offsets / max(|cos|, MIN_TAIL_COS)
 MIN_TAIL_COS = 0.05
 NEAR_LIGHT_SAMPLES = 2     # light samples per march point next to a light (placement.near_lights)
@@ -672,8 +673,11 @@ class _Session:
         records = self.placer.records()
         # batches run on the session's threads (each lookup then on its own
         # batch's thread: a worker must not wait on the pool it runs on)
+        # chunks larger than one thread's fastest: the batches' threads then
+        # hand the GIL over less often (docs/cache.md §4)
         caches = {k: RadianceCache(records[k], weight_kind=self.params.weight_kind,
-                                   min_entries=RENDER_MIN_ENTRIES)
+                                   min_entries=RENDER_MIN_ENTRIES, chunk=RENDER_LOOKUP_CHUNK,
+                                   lookup_chunk=RENDER_LOOKUP_CHUNK)
                   for k in CACHES}
         for c in caches.values():
             c.lookup(np.zeros((0, 3)))   # its columns, built once before threads share it
