@@ -269,7 +269,7 @@ def equal_error(rows, aniso):
                 cpu = (f"; CPU {how_c}{c2:.0f} s ({c2 / r1['cpu_seconds']:.2f}x its "
                        f"{r1['cpu_seconds']:.0f} s)")
             print(f"  at {_label(r1)}'s {what} {e1:.2e}: cache2-aniso needs {how}{n2:.0f} "
-                  f"records ({n2 / r1['records_total']:.2f}x its {r1['records_total']}) and "
+                  f"records ({n2 / r1['records_total']:.2f}x its {r1['records_total']:.0f}) and "
                   f"{how_s}{s2:.0f} s ({s2 / r1['seconds']:.2f}x its {r1['seconds']:.0f} s){cpu}")
 
 

@@ -10,7 +10,9 @@ this prints bench_cache's equal-error lines (what cache2-aniso needs at each
 cache1 run's RMSE, off the lower envelope of its runs), then per run
 (method and thresholds) the mean and range over the seeds of records,
 wall-clock, CPU time and RMSE (less the reference's own), and per cache1
-run the ratios seed by seed with their mean.
+run the ratios seed by seed with their mean. Last, the same equal error on
+the runs pooled over the seeds (`pooled`): what cache2-aniso needs to reach
+cache1's expected error rather than one seed's draw of it.
 """
 
 from __future__ import annotations
@@ -58,6 +60,42 @@ def summarise(runs_by_seed, bench=None):
     return per_run, per_cache1
 
 
+def pooled(runs_by_seed, bench=None):
+    """One row per run present in every seed, averaged over the seeds:
+    records, wall-clock and CPU seconds as means; each image's RMSE as the
+    root of the mean square (less the reference's own, as the rows hold it),
+    so that it estimates the run's expected error. A single seed's cache1 row
+    is one draw of its error (on patio 8.9e-3 to 1.16e-2 over three seeds),
+    and each seed's ratio inherits that draw; the pooled rows compare the
+    expected errors. Returns the rows, in the first seed's order."""
+    bench = bench or _bench()
+    groups = collections.defaultdict(list)
+    for _, rows in runs_by_seed:
+        for r in rows:
+            if r["method"] in ("cache1", "cache2-aniso", "cache2-iso"):
+                groups[bench._label(r)].append(r)
+    out = []
+    for rs in groups.values():
+        if len(rs) != len(runs_by_seed):
+            continue
+        row = dict(rs[0], records_total=float(np.mean([r["records_total"] for r in rs])),
+                   seconds=float(np.mean([r["seconds"] for r in rs])),
+                   seeds=len(rs))
+        if all("cpu_seconds" in r for r in rs):
+            row["cpu_seconds"] = float(np.mean([r["cpu_seconds"] for r in rs]))
+        else:
+            row.pop("cpu_seconds", None)
+        row["errors"] = {}
+        for key in rs[0]["errors"]:
+            e = np.array([r["errors"][key] for r in rs], float)
+            row["errors"][key] = [float(np.sqrt(np.mean(e[:, 0] ** 2))), float(e[:, 1].mean()),
+                                  float(e[:, 2].mean()), float(np.sqrt(np.mean(e[:, 3] ** 2)))]
+        for k in ("equal_error", "equal_error_volume"):
+            row.pop(k, None)
+        out.append(row)
+    return out
+
+
 def _span(v):
     v = np.asarray(v, float)
     return f"{np.nanmean(v):.4g} [{np.nanmin(v):.4g}-{np.nanmax(v):.4g}]"
@@ -83,6 +121,11 @@ def main(argv=None, bench=None):
             if vals:
                 print(f"    {name}: " + " / ".join(f"{v:.2f}" for v in vals)
                       + f", mean {np.nanmean(vals):.2f}")
+    rows = pooled(runs, bench)
+    if any(r["method"] == "cache1" for r in rows):
+        print(f"\npooled over {len(runs)} seeds (mean records and seconds, RMSE the root of "
+              f"the mean square):")
+        (bench or _bench()).equal_error(rows, [r for r in rows if r["method"] == "cache2-aniso"])
     return 0
 
 

@@ -5,6 +5,7 @@ stated this way, so a wrong interpolation would misreport them)."""
 import importlib.util
 import pathlib
 
+import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -84,6 +85,41 @@ def test_seeds_summary_keeps_each_seeds_equal_error(bench):
     assert first["records_ratio"] == pytest.approx(0.2) and first["time_ratio"] == pytest.approx(0.4)
     assert second is None
 
+
+
+def test_pooled_seeds_compare_expected_errors(bench):
+    """bench_seeds.pooled: per run the mean records and seconds and the root
+    of the mean square error over the seeds; equal error on the pooled rows
+    then reads cache1's expected RMSE off cache2-aniso's pooled envelope."""
+    spec = importlib.util.spec_from_file_location("bench_seeds", ROOT / "bench" / "bench_seeds.py")
+    seeds = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(seeds)
+
+    def row(method, eps, records, rmse, seconds):
+        return {"method": method, "eps": eps, "records_total": records, "seconds": seconds,
+                "cpu_seconds": 2 * seconds,
+                "errors": {"Combined": [rmse, 0.1, 1.0, rmse], "Volume": [rmse, 0.1, 1.0, rmse]}}
+    s1 = [row("cache2-aniso", [0.5, 1.5], 100, 0.03, 10.0), row("cache2-aniso", [0.25, 0.75], 200, 0.01, 20.0),
+          row("cache1", [0.5, 1.5], 1000, 0.02, 30.0), row("cache2-aniso", [1.0, 3.0], 50, 0.05, 5.0)]
+    s2 = [row("cache2-aniso", [0.5, 1.5], 300, 0.04, 14.0), row("cache2-aniso", [0.25, 0.75], 400, 0.02, 24.0),
+          row("cache1", [0.5, 1.5], 3000, 0.01, 50.0)]            # no eps 1 / 3: left out
+    rows = seeds.pooled([("seed 1", s1), ("seed 2", s2)], bench)
+    by = {(r["method"], tuple(r["eps"])): r for r in rows}
+    assert set(by) == {("cache2-aniso", (0.5, 1.5)), ("cache2-aniso", (0.25, 0.75)), ("cache1", (0.5, 1.5))}
+    c1 = by["cache1", (0.5, 1.5)]
+    assert c1["records_total"] == 2000 and c1["seconds"] == 40 and c1["cpu_seconds"] == 80
+    assert c1["errors"]["Combined"][3] == pytest.approx(np.sqrt((0.02 ** 2 + 0.01 ** 2) / 2))
+    a1, a2 = by["cache2-aniso", (0.5, 1.5)], by["cache2-aniso", (0.25, 0.75)]
+    assert a1["errors"]["Combined"][0] == pytest.approx(np.sqrt((0.03 ** 2 + 0.04 ** 2) / 2))
+    bench.equal_error(rows, [a1, a2])
+    e1, e2, e = (a1["errors"]["Combined"][3], a2["errors"]["Combined"][3],
+                 c1["errors"]["Combined"][3])
+    t = np.log(e / e1) / np.log(e2 / e1)
+    want = np.exp((1 - t) * np.log(200) + t * np.log(300))
+    assert c1["equal_error"]["aniso_records"] == pytest.approx(want)
+    assert c1["equal_error"]["records_ratio"] == pytest.approx(want / 2000)
+    # the seeds' own rows are left as they were
+    assert "equal_error" not in s1[2] and s1[2]["records_total"] == 1000
 
 def test_seeds_runs_each_seed_with_its_own_json_against_one_reference(bench):
     argv = ["statues", "--full", "--seeds", "1,2", "--json=out/x.json", "--eps", "0.5,1.5"]
