@@ -172,6 +172,7 @@ DEFAULT_GRAD_BOUND = None  # second order: radii <= kappa L / |grad L . e_i| if 
 DEFAULT_TAU = 0.5         # neighbour check: relative disagreement that shrinks records
 MAX_ROUNDS = 64           # guard on placement rounds per batch of points
 COVERAGE_CHUNK = 1 << 16  # points per coverage query
+INDEX_CHUNK = 1 << 15     # points per index query chunk in placement: fewer GIL hand-overs (docs/cache.md §4)
 LIGHT_CLIP_FLOOR = 16.0   # light clipping may shrink records down to r_min / 16
 NEAR_LIGHT = 0.01         # near-light distance when asked for None, fraction of the scene's diagonal
 
@@ -465,7 +466,7 @@ def sphere_pairs(pos, R, qi, tj):
     top = float(R.max())
     lvl = np.floor(np.log2(top / R) + 1e-12).astype(np.int64)
     reach = 2.0 * top * 2.0 ** -lvl.astype(float)           # >= 2 R on every level
-    idx = CacheIndex()
+    idx = CacheIndex(chunk=INDEX_CHUNK)
     idx.add(pos[qi], np.broadcast_to(np.eye(3), (len(qi), 3, 3)),
             np.repeat(reach[qi][:, None], 3, axis=1))
     pt, pq = idx.query(pos[tj])
@@ -689,7 +690,8 @@ class Placer:
             # every march point asks it whether it is covered: the coverage
             # grid over the scene answers most of them (core/coverage_grid.py)
             self._rc[k] = RadianceCache(self.rec[k], weight_kind=self.params.weight_kind,
-                                        pool=self.pool, grid_bounds=self.scene.bounds())
+                                        pool=self.pool, grid_bounds=self.scene.bounds(),
+                                        chunk=INDEX_CHUNK)
         return self._rc[k]
 
     def _floor(self, which, new_L):
@@ -864,13 +866,14 @@ class Placer:
                 # what is still uncovered: only the new records can have changed
                 # it, and the older records that shrank, inside their old regions
                 if old_shrunk:
-                    was = CacheIndex()
+                    was = CacheIndex(chunk=INDEX_CHUNK)
                     was.add(shrunk)
                     cand = np.union1d(p, np.flatnonzero(was.covered(x)))
                     still = cand[self._uncovered(x[cand], self.cache(k))]
                 elif len(rec):
                     still = p[self._uncovered(x[p], RadianceCache(
-                        rec, weight_kind=self.params.weight_kind, pool=self.pool))]
+                        rec, weight_kind=self.params.weight_kind, pool=self.pool,
+                        chunk=INDEX_CHUNK))]
                 else:
                     still = p
                 pend[k] = still[~never[k][still]]

@@ -34,7 +34,7 @@ def pairs(pi, ri):
 
 @pytest.mark.parametrize("kw", [dict(), dict(entries_per_record=8), dict(mode="levels"),
                                 dict(mode="levels", cells_per_radius=2.5), dict(cell_exponent=-3),
-                                dict(min_entries=1 << 16)])
+                                dict(min_entries=1 << 16), dict(chunk=333)])
 def test_matches_brute_force_with_incremental_insertion(kw):
     rng = np.random.default_rng(7)
     # batches whose sizes drift (small records first, then large) force grid rebuilds

@@ -104,7 +104,7 @@ from ..errors import SceneError
 from ..film import Film, PathAccumulator, PreviewThrottle
 from ..interpolation import SPLIT, RadianceCache
 from ..nee import single_scattering
-from ..placement import CACHES, Placer, near_lights, resolve_params
+from ..placement import CACHES, INDEX_CHUNK, Placer, near_lights, resolve_params
 from ..render import RenderResult
 from ..sampling import PixelStrata, dot, pixel_offsets
 from ..silhouettes import pixel_boxes
@@ -456,7 +456,7 @@ class _Shrunk:
                 if len(new):
                     self.seen[k][new] = True
                     if k not in self.index:
-                        self.index[k] = CacheIndex(grid_bounds=self.bounds)
+                        self.index[k] = CacheIndex(grid_bounds=self.bounds, chunk=INDEX_CHUNK)
                     self.index[k].add(rec.position[new], rec.axes[new], r0[new])
                     if self.camera is not None:
                         self.boxes.append(pixel_boxes(self.camera, *self.size,
