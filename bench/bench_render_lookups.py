@@ -6,9 +6,10 @@ the rounds show the spread). A script, not a test: prints seconds.
     .venv/bin/python bench/bench_render_lookups.py patio --threads 2 \
         --configs 4096,262144 65536,262144 65536,0 --rounds 2
 
-A configuration is CHUNK,FLOOR: `RENDER_LOOKUP_CHUNK`, the points per
-`interpolate` chunk and per index query, and `RENDER_MIN_ENTRIES`, the
-floor under the render index's entry budget (docs/cache.md §4). The default settings are the fastest ones of the README
+A configuration is CHUNK,FLOOR[,PLACING]: `RENDER_LOOKUP_CHUNK`, the
+points per `interpolate` chunk and per index query, `RENDER_MIN_ENTRIES`,
+the floor under the render index's entry budget, and placement's
+`INDEX_CHUNK` (default: the current one) (docs/cache.md §4). The default settings are the fastest ones of the README
 (direct single scattering, 4 surface paths, stride 4); --paper uses the
 paper's cached single scattering at ε 0.5 / 1.5 instead.
 """
@@ -17,6 +18,7 @@ import pathlib
 import time
 
 import volcache.core.integrators.cached as cached
+import volcache.core.placement as placement
 from volcache.core.render import RenderSettings, render
 from volcache.volcache_addon.cli import load_scene
 
@@ -33,28 +35,32 @@ def main(argv=None):
     ap.add_argument("--paper", action="store_true", help="cached single scattering, ε 0.5 / 1.5")
     a = ap.parse_args(argv)
     configs = [tuple(int(v) for v in c.split(",")) for c in a.configs]
+    configs = [c if len(c) == 3 else c + (placement.INDEX_CHUNK,) for c in configs]
     scene = load_scene(str(ROOT / "sample_blends" / f"{a.scene}.blend"))
     if a.paper:
         kw = dict(eps_single=0.5, eps_multiple=1.5)
     else:
         kw = dict(single_scattering="direct", direct_samples=4, surface_paths=4, march_stride=4,
                   eps_single=0.25, eps_multiple=0.1)
-    chunk0, floor0 = cached.RENDER_LOOKUP_CHUNK, cached.RENDER_MIN_ENTRIES
+    chunk0, floor0, place0 = (cached.RENDER_LOOKUP_CHUNK, cached.RENDER_MIN_ENTRIES,
+                              placement.INDEX_CHUNK)
     try:
         for rnd in range(a.rounds):
             # alternate the order: the host's speed drifts within a round too
-            for chunk, floor in (configs if rnd % 2 == 0 else configs[::-1]):
+            for chunk, floor, place in (configs if rnd % 2 == 0 else configs[::-1]):
                 cached.RENDER_LOOKUP_CHUNK = chunk
                 cached.RENDER_MIN_ENTRIES = floor
+                placement.INDEX_CHUNK = cached.INDEX_CHUNK = place
                 s = RenderSettings(method="cache2-aniso", directions=256, spp=16, seed=1,
                                    threads=a.threads, resolution_scale=a.scale, **kw)
                 t = time.perf_counter()
                 st = render(scene, s).stats
-                print(f"round {rnd}  chunk {chunk:6d}  floor {floor:7d}: "
+                print(f"round {rnd}  chunk {chunk:6d}  floor {floor:7d}  placing's {place:6d}: "
                       f"{time.perf_counter() - t:6.2f} s  (placing {st['time_placing']:.2f}, "
                       f"rendering {st['time_rendering']:.2f})", flush=True)
     finally:
         cached.RENDER_LOOKUP_CHUNK, cached.RENDER_MIN_ENTRIES = chunk0, floor0
+        placement.INDEX_CHUNK = cached.INDEX_CHUNK = place0
     return 0
 
 

@@ -172,7 +172,7 @@ DEFAULT_GRAD_BOUND = None  # second order: radii <= kappa L / |grad L . e_i| if 
 DEFAULT_TAU = 0.5         # neighbour check: relative disagreement that shrinks records
 MAX_ROUNDS = 64           # guard on placement rounds per batch of points
 COVERAGE_CHUNK = 1 << 16  # points per coverage query
-INDEX_CHUNK = 1 << 15     # points per index query chunk in placement: fewer GIL hand-overs (docs/cache.md §4)
+INDEX_CHUNK = 1 << 13     # points per index query chunk in placement (docs/cache.md §4: 2^15 measured, not better)
 LIGHT_CLIP_FLOOR = 16.0   # light clipping may shrink records down to r_min / 16
 NEAR_LIGHT = 0.01         # near-light distance when asked for None, fraction of the scene's diagonal
 
