@@ -9,9 +9,10 @@ the rounds show the spread). A script, not a test: prints seconds.
 A configuration is CHUNK,FLOOR[,PLACING]: `RENDER_LOOKUP_CHUNK`, the
 points per `interpolate` chunk and per index query, `RENDER_MIN_ENTRIES`,
 the floor under the render index's entry budget, and placement's
-`INDEX_CHUNK` (default: the current one) (docs/cache.md §4). The default settings are the fastest ones of the README
-(direct single scattering, 4 surface paths, stride 4); --paper uses the
-paper's cached single scattering at ε 0.5 / 1.5 instead.
+`INDEX_CHUNK` (default: the current one); docs/cache.md §4. The default
+settings are the fastest ones of the README (direct single scattering, 4
+surface paths, stride 4); --paper uses the paper's cached single
+scattering at ε 0.5 / 1.5 instead.
 """
 import argparse
 import pathlib

@@ -106,6 +106,7 @@ def main(argv=None, bench=None):
     ap.add_argument("json", nargs="+", help="bench_cache.py --json files, one per seed")
     a = ap.parse_args(argv)
     runs = [(p, json.load(open(p))) for p in a.json]
+    bench = bench or _bench()
     per_run, per_cache1 = summarise(runs, bench)
     print(f"\nover {len(runs)} seeds: mean [min-max]")
     for (method, eps), f in per_run.items():
@@ -125,7 +126,7 @@ def main(argv=None, bench=None):
     if any(r["method"] == "cache1" for r in rows):
         print(f"\npooled over {len(runs)} seeds (mean records and seconds, RMSE the root of "
               f"the mean square):")
-        (bench or _bench()).equal_error(rows, [r for r in rows if r["method"] == "cache2-aniso"])
+        bench.equal_error(rows, [r for r in rows if r["method"] == "cache2-aniso"])
     return 0
 
 
