@@ -11,12 +11,22 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_cache", ROOT / "bench" / "bench_cache.py")
+def _load(name):
+    """A bench/ script as a module (bench/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return _load("bench_cache")
+
+
+@pytest.fixture(scope="module")
+def seeds():
+    return _load("bench_seeds")
 
 
 def _run(records, rmse, seconds=10.0):
@@ -63,14 +73,10 @@ def test_equal_error_stores_ratios_in_the_cache1_rows(bench):
     assert cache1["equal_error_volume"]["aniso_records"] == pytest.approx(500)
 
 
-def test_seeds_summary_keeps_each_seeds_equal_error(bench):
+def test_seeds_summary_keeps_each_seeds_equal_error(bench, seeds):
     """bench/bench_seeds.py: per run the values of every seed, and per
     cache1 run the equal-error ratios of each seed (None where no
     cache2-aniso run reached its RMSE), each from that seed's own runs."""
-    spec = importlib.util.spec_from_file_location("bench_seeds", ROOT / "bench" / "bench_seeds.py")
-    seeds = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(seeds)
-
     def cache1(records, rmse):
         return {"method": "cache1", "eps": [0.5, 1.5], "records_total": records, "seconds": 4.0,
                 "errors": {"Combined": [0, 0, 1, rmse], "Volume": [0, 0, 1, rmse]}}
@@ -86,26 +92,25 @@ def test_seeds_summary_keeps_each_seeds_equal_error(bench):
     assert second is None
 
 
-
-def test_pooled_seeds_compare_expected_errors(bench):
+def test_pooled_seeds_compare_expected_errors(bench, seeds):
     """bench_seeds.pooled: per run the mean records and seconds and the root
     of the mean square error over the seeds; equal error on the pooled rows
     then reads cache1's expected RMSE off cache2-aniso's pooled envelope."""
-    spec = importlib.util.spec_from_file_location("bench_seeds", ROOT / "bench" / "bench_seeds.py")
-    seeds = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(seeds)
-
     def row(method, eps, records, rmse, seconds):
         return {"method": method, "eps": eps, "records_total": records, "seconds": seconds,
                 "cpu_seconds": 2 * seconds,
                 "errors": {"Combined": [rmse, 0.1, 1.0, rmse], "Volume": [rmse, 0.1, 1.0, rmse]}}
-    s1 = [row("cache2-aniso", [0.5, 1.5], 100, 0.03, 10.0), row("cache2-aniso", [0.25, 0.75], 200, 0.01, 20.0),
-          row("cache1", [0.5, 1.5], 1000, 0.02, 30.0), row("cache2-aniso", [1.0, 3.0], 50, 0.05, 5.0)]
-    s2 = [row("cache2-aniso", [0.5, 1.5], 300, 0.04, 14.0), row("cache2-aniso", [0.25, 0.75], 400, 0.02, 24.0),
+    s1 = [row("cache2-aniso", [0.5, 1.5], 100, 0.03, 10.0),
+          row("cache2-aniso", [0.25, 0.75], 200, 0.01, 20.0),
+          row("cache1", [0.5, 1.5], 1000, 0.02, 30.0),
+          row("cache2-aniso", [1.0, 3.0], 50, 0.05, 5.0)]
+    s2 = [row("cache2-aniso", [0.5, 1.5], 300, 0.04, 14.0),
+          row("cache2-aniso", [0.25, 0.75], 400, 0.02, 24.0),
           row("cache1", [0.5, 1.5], 3000, 0.01, 50.0)]            # no eps 1 / 3: left out
     rows = seeds.pooled([("seed 1", s1), ("seed 2", s2)], bench)
     by = {(r["method"], tuple(r["eps"])): r for r in rows}
-    assert set(by) == {("cache2-aniso", (0.5, 1.5)), ("cache2-aniso", (0.25, 0.75)), ("cache1", (0.5, 1.5))}
+    assert set(by) == {("cache2-aniso", (0.5, 1.5)), ("cache2-aniso", (0.25, 0.75)),
+                       ("cache1", (0.5, 1.5))}
     c1 = by["cache1", (0.5, 1.5)]
     assert c1["records_total"] == 2000 and c1["seconds"] == 40 and c1["cpu_seconds"] == 80
     assert c1["errors"]["Combined"][3] == pytest.approx(np.sqrt((0.02 ** 2 + 0.01 ** 2) / 2))
@@ -120,6 +125,7 @@ def test_pooled_seeds_compare_expected_errors(bench):
     assert c1["equal_error"]["records_ratio"] == pytest.approx(want / 2000)
     # the seeds' own rows are left as they were
     assert "equal_error" not in s1[2] and s1[2]["records_total"] == 1000
+
 
 def test_seeds_runs_each_seed_with_its_own_json_against_one_reference(bench):
     argv = ["statues", "--full", "--seeds", "1,2", "--json=out/x.json", "--eps", "0.5,1.5"]
