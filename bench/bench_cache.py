@@ -9,7 +9,8 @@ reference, per sample scene: the paper's comparison table.
     .venv/bin/python bench/bench_cache.py statues --full --methods cache2-aniso,cache1 \
         --eps 0.5,1.5 0.25,0.75 --no-equal-time --seeds 1,2,3 --json bench/refs/eq.json
         # once per seed (eq_seed1.json ...), all against the one reference of
-        # seed 1001, then bench_seeds.py's equal error seed by seed and means
+        # seed 1001, then bench_seeds.py's equal error seed by seed, the means
+        # and the runs pooled over the seeds
 
 For each scene:
 1. the reference: Cycles (CPU, box filter of one pixel, no denoising,
