@@ -107,8 +107,18 @@ class CoverageGrid:
         return np.repeat(first - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
 
     def _bump(self, cells, sign):
-        if len(cells) > len(self.count) // 16:
-            self.count += (sign * np.bincount(cells, minlength=len(self.count))).astype(np.int32)
+        if not len(cells):
+            return
+        # a chunk's regions are few and near each other, so their cells span a
+        # small part of the grid: count over that span only (a bincount over
+        # all 4M cells took most of the time of marking), and sort-free, which
+        # np.unique is not
+        lo, hi = int(cells.min()), int(cells.max()) + 1
+        if hi - lo <= 8 * len(cells) or len(cells) > len(self.count) // 16:
+            n = np.bincount(cells - lo, minlength=hi - lo).astype(np.int32)
+            if sign < 0:
+                np.negative(n, out=n)
+            self.count[lo:hi] += n
         else:
             u, n = np.unique(cells, return_counts=True)
             self.count[u] += (sign * n).astype(np.int32)

@@ -6,7 +6,7 @@ gives the same answers as the weight sum without it."""
 import numpy as np
 
 from volcache.core.cache_index import CacheIndex, brute_force_query, ellipsoid_d2, ellipsoid_matrices
-from volcache.core.coverage_grid import CoverageGrid
+from volcache.core.coverage_grid import FULL_D, CoverageGrid
 from volcache.tests.test_cache_index import near_boundary, random_records
 
 BOX = (np.zeros(3), np.ones(3))
@@ -43,6 +43,26 @@ def test_a_large_sphere_holds_most_of_its_volume_in_marked_cells():
     # the bound d + delta / r <= 0.99 keeps the cells within r (0.99 - delta / r)
     # of the centre: (0.99 - 0.045)^3 = 0.84 of the sphere
     assert 0.80 < held / (4 / 3 * np.pi * r ** 3) < 0.90
+
+
+def test_counts_are_the_regions_holding_each_cell():
+    """Marking counts each region once per cell it holds, whether a chunk's
+    cells are counted over their span or sorted (regions far apart)."""
+    rng = np.random.default_rng(11)
+    for spread in (0.05, 1.0):       # clustered (the span) and scattered (sorted)
+        pos, axes, radii = random_records(30, rng, 0.05, 0.2)
+        pos = 0.5 + spread * (pos - 0.5)
+        grid = CoverageGrid(*BOX, cells=1 << 18)
+        grid.add(pos, axes, radii)
+        want = np.zeros(len(grid.count), np.int64)
+        for i in range(len(pos)):      # one region at a time: no repeats within one
+            rho = FULL_D - grid.delta / radii[i].min()
+            if rho > 0.5:
+                cells = grid._cells(pos[i:i + 1], axes[i:i + 1], radii[i:i + 1], np.array([rho]))
+                assert len(np.unique(cells)) == len(cells)
+                want[cells] += 1
+        assert want.any()
+        assert np.array_equal(grid.count, want)
 
 
 def test_remove_takes_out_exactly_what_add_put_in():
