@@ -650,7 +650,10 @@ class _Session:
                         pm = shrunk_before.pixel_mask() | shrunk_now.pixel_mask()
                         sel = np.flatnonzero(pm[mb.pixel[mb.ray]])
                         xs = x[sel]
-                        sel = sel[shrunk_before.inside(xs) | shrunk_now.inside(xs)]
+                        hit = shrunk_before.inside(xs)
+                        rest = np.flatnonzero(~hit)   # the other test only where needed
+                        hit[rest] = shrunk_now.inside(xs[rest])
+                        sel = sel[hit]
                         x, look_m = x[sel], look_m[sel]
                     # called for every batch: its seeds count calls
                     placer.cover(x, cancel, only={"multiple": look_m})
