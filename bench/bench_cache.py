@@ -295,6 +295,8 @@ def _label(row):
         q += f" near={row['near_light']:.2g}"
     if row.get("radius_max"):
         q += f" rmax={row['radius_max']:g}"
+    if row.get("light_clip") not in (None, 1.0):
+        q += f" clip={row['light_clip']:g}"
     if row.get("error_floor") is not None:
         q += f" floor={row['error_floor']:g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
@@ -471,6 +473,9 @@ def main(argv=None):
     ap.add_argument("--error-floor", type=float, default=None,
                     help="the metric's luminance floor, a fraction of the cache's mean "
                          "(RenderSettings.error_floor; default 0.05)")
+    ap.add_argument("--light-clip", type=float, default=None,
+                    help="single cache: a region reaches at most this fraction of its "
+                         "distance to a light (RenderSettings.light_clip; default 1)")
     ap.add_argument("--radius-max", type=float, default=None,
                     help="both caches' largest record radius, in metres (RenderSettings."
                          "radius_max; default: a tenth of the scene's diagonal)")
@@ -606,6 +611,8 @@ def main(argv=None):
                 extra["radius_max"] = args.radius_max
             if args.error_floor is not None:
                 extra["error_floor"] = args.error_floor
+            if args.light_clip is not None:
+                extra["light_clip"] = args.light_clip
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -635,7 +642,7 @@ def main(argv=None):
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
                        near_light=st.get("near_light"), radius_max=args.radius_max,
-                       error_floor=args.error_floor,
+                       error_floor=args.error_floor, light_clip=s.light_clip,
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
                        placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],

@@ -91,7 +91,14 @@ Light clipping (`clip_at_lights`, single cache). Rays pass through lights,
 and the in-scattered radiance jumps at an area light's polygon (its dark
 back) and at a sphere light's surface (the uniform, 4π-lit inside, where a
 record has ∇L = HL = 0): no region may cross one. world_fog's sphere light
-made VolumeSingle 5.9x too bright without it, 1.01 with it.
+made VolumeSingle 5.9x too bright without it, 1.01 with it. `light_clip`
+(a fraction, default 1: up to the light) holds the longest axis to that
+fraction of the distance instead: next to a lamp the light falls off
+convexly, and the first-order extrapolation across a region as large as
+its distance to the lamp is well under it (statues' glow 5% dark at 400x300;
+docs/cache.md §12). The second-order metric does not stop it: its error is
+integrated over the region, and near a lamp it allows regions larger than
+the distance to the lamp.
 
 Near lights (`near_lights`, single cache, `near_light` δ; an option, off by
 default; None: 1% of the scene's diagonal). Clipped regions are as small as their
@@ -204,6 +211,7 @@ class CacheParams:
     threads: int = 0
     diag: float = 1.0
     near_light: float = 0.0   # single cache: no records this close to a light (`near_lights`)
+    light_clip: float = 1.0   # single cache: regions reach at most this fraction of the distance to a light
 
     def ladder(self):
         """Cell sizes of the thinning grid: r_max, r_max/2, ... down to r_min,
@@ -284,7 +292,8 @@ def resolve_params(scene, settings, width, height):
                        floor=float(getattr(settings, "error_floor", DEFAULT_FLOOR)),
                        directions=int(settings.directions), steps=int(settings.record_steps),
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
-                       threads=int(settings.threads), diag=diag, near_light=near)
+                       threads=int(settings.threads), diag=diag, near_light=near,
+                       light_clip=float(getattr(settings, "light_clip", 1.0)))
 
 
 # --------------------------------------------------------------------------- regions
@@ -404,7 +413,7 @@ def near_lights(scene, x, distance):
     return light_distances(scene, x, within=distance) < distance
 
 
-def clip_at_lights(scene, rec, r_floor):
+def clip_at_lights(scene, rec, r_floor, fraction=1.0):
     """Shrink records (in place) whose region would reach a light's surface.
     Lights are transparent: a ray goes through an area light or into a
     sphere light and the in-scattered radiance jumps there (the dark back of
@@ -415,10 +424,14 @@ def clip_at_lights(scene, rec, r_floor):
     (below r_min: a region that crosses a lamp's plane by a fraction of r_min
     already draws a bright line where camera rays graze the lamp; fog_box at
     100x75 had pixels 7x too bright along its lamp's plane with r_min as
-    the floor). Returns the number of records shrunk."""
+    the floor). `fraction` < 1 keeps the longest axis below that fraction of
+    the distance: the light's fall-off is convex, and a first-order
+    extrapolation across a region as large as the distance to the lamp is
+    well below it (the light-clip paragraph of the module docstring).
+    Returns the number of records shrunk."""
     if not len(rec):
         return 0
-    d = light_distances(scene, rec.position)
+    d = float(fraction) * light_distances(scene, rec.position)
     cap = np.maximum(d, r_floor)
     s = np.minimum(1.0, cap / rec.radii[:, 2])
     s = np.maximum(s, np.minimum(1.0, r_floor / rec.radii[:, 0]))
@@ -824,7 +837,8 @@ class Placer:
                 made = order[ok]                      # points that got a record (sorted)
                 if k == "single":   # multiple scattering is continuous across lights
                     self.stats.clipped_at_lights += clip_at_lights(
-                        self.scene, rec, self.params.r_min / LIGHT_CLIP_FLOOR)
+                        self.scene, rec, self.params.r_min / LIGHT_CLIP_FLOOR,
+                        self.params.light_clip)
                 old_shrunk = False
                 if len(rec):
                     s_old, s_new = consistency_scales(self.rec[k], rec, self.params.tau,

@@ -91,6 +91,7 @@ class RenderSettings:
     single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
     direct_samples: int = 4            # "direct": light samples per camera ray and light
     near_light: float | None = 0.0     # single cache: NEE, not records, this close to a light (m); 0: off, None: 1% of the scene diagonal
+    light_clip: float = 1.0            # single cache: a region reaches at most this fraction of its distance to a light
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):
@@ -129,6 +130,9 @@ class RenderSettings:
                                                     and self.near_light >= 0):
                 raise SceneError(f"near light distance must be >= 0 (0 = off), got "
                                  f"{self.near_light}")
+            if not (np.isfinite(self.light_clip) and 0 < self.light_clip <= 1):
+                raise SceneError(f"light clip must be in (0, 1] (a fraction of a record's "
+                                 f"distance to the nearest light), got {self.light_clip}")
             for name in ("march_step", "radius_min", "radius_max"):
                 v = getattr(self, name)
                 if v is not None and not (np.isfinite(v) and v >= 0):

@@ -145,6 +145,14 @@ def test_settings_map_to_the_core(registered):
     p.near_light = 0.3
     assert to_render_settings(p).near_light == pytest.approx(0.3)
     p.near_light_direct, p.near_light = False, 0.0
+    # the lamp clip and the error floor: the core's defaults, then what is set
+    d = RenderSettings()
+    s = to_render_settings(p)
+    assert (s.light_clip, s.error_floor) == (d.light_clip, pytest.approx(d.error_floor))
+    p.light_clip, p.error_floor = 0.5, 0.34
+    s = to_render_settings(p)
+    assert (s.light_clip, s.error_floor) == (0.5, pytest.approx(0.34))
+    p.light_clip, p.error_floor = d.light_clip, d.error_floor
     p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:

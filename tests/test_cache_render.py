@@ -112,7 +112,7 @@ def test_fog_next_to_a_light_is_estimated_directly():
         st = r.stats
         assert st["records"]["single"] == 0 and st["render_lookups_per_cache"]["single"] == 0
         assert st["near_light_points"] == st["march_points"] > 0 and st["near_light_rays"] > 0
-        assert st["near_light"] == 10.0
+        assert st["near_light"] == 10.0 and st["light_clip"] == 1.0
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
     off = render(sc, fast()).stats
@@ -329,6 +329,9 @@ def test_settings_the_cache_methods_refuse():
         render(sc, fast(single_scattering="direct", direct_samples=0))
     with pytest.raises(SceneError, match="march stride must be a whole number >= 1"):
         render(sc, fast(march_stride=2.5))
+    for clip in (0.0, 1.5, float("nan")):
+        with pytest.raises(SceneError, match=r"light clip must be in \(0, 1\]"):
+            render(sc, fast(light_clip=clip))
 
 
 def test_peak_cap_can_be_turned_off():

@@ -126,6 +126,12 @@ BAD = [
      "argument --surface-paths: '0' is out of range (an integer >= 1)"),
     (["render", "SCENE", "-o", "out.exr", "--near-light", "-0.1"],
      "argument --near-light: '-0.1' is out of range (a length >= 0)"),
+    (["render", "SCENE", "-o", "out.exr", "--light-clip", "0"],
+     "argument --light-clip: '0' is out of range (a fraction in (0, 1])"),
+    (["render", "SCENE", "-o", "out.exr", "--light-clip", "1.5"],
+     "argument --light-clip: '1.5' is out of range (a fraction in (0, 1])"),
+    (["render", "SCENE", "-o", "out.exr", "--error-floor", "-1"],
+     "argument --error-floor: '-1' is out of range (a number >= 0)"),
     (["render", "SCENE", "-o", "nowhere/out.exr"], "the folder '{tmp}/nowhere' does not exist"),
     (["render", "SCENE", "-o", "afile/out.exr"], "the folder '{tmp}/afile' does not exist"),
     (["render", "SCENE", "-o", "out.exr", "--stats-json", "nowhere/s.json"], "stats JSON"),
@@ -224,6 +230,10 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
                    "cache1", "--near-light", "0.25", "--quiet"])
     assert rc == 0 and calls[-1].near_light == 0.25
+    assert calls[-1].light_clip == 1.0 and calls[-1].error_floor == 0.05
+    rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
+                   "cache2-aniso", "--light-clip", "0.5", "--error-floor", "0.34", "--quiet"])
+    assert rc == 0 and calls[-1].light_clip == 0.5 and calls[-1].error_floor == 0.34
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

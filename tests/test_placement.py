@@ -258,6 +258,30 @@ def test_regions_do_not_cross_a_light():
     np.testing.assert_allclose(rec.radii[2], [0.2, 0.5, 0.8])
 
 
+def test_light_clip_keeps_regions_a_fraction_of_their_distance_from_a_light():
+    """fraction < 1: the longest axis ends at that fraction of the distance
+    to the light (a convex fall-off is not extrapolated across the whole
+    distance), still no shorter axis below the floor, and far records alone."""
+    sc = lamp_box()
+    pos = [[0, 0, 1.6], [0, 0, 1.95], [0, 0, 1.0], [0.9, 0.9, 0.3]]
+    radii = [[0.2, 0.5, 0.8]] * 4
+    d = light_distances(sc, np.array(pos, float))
+    np.testing.assert_allclose(d[:3], [0.3, 0.05, 0.9], atol=1e-12)
+    full = make_records(pos, np.ones((4, 3)), radii=radii)
+    half = make_records(pos, np.ones((4, 3)), radii=radii)
+    assert clip_at_lights(sc, full, 0.01) == 2
+    assert clip_at_lights(sc, half, 0.01, fraction=0.5) == 3
+    axes = np.array([0.2, 0.5, 0.8])
+    np.testing.assert_allclose(full.radii[0], axes * 0.3 / 0.8)
+    np.testing.assert_allclose(half.radii[0], axes * 0.15 / 0.8)
+    np.testing.assert_allclose(full.radii[1], axes * 0.05 / 0.8)
+    np.testing.assert_allclose(half.radii[1], axes * 0.01 / 0.2)    # the shortest axis' floor
+    np.testing.assert_allclose(full.radii[2], axes)
+    np.testing.assert_allclose(half.radii[2], axes * 0.45 / 0.8)
+    np.testing.assert_allclose(half.radii[3], axes)
+    assert 0.5 * d[3] > 0.8
+
+
 def test_light_distances_within_a_bound_are_the_distances():
     """`within` skips the points far from every light (a bounding-sphere
     test), and gives the others their exact distances: the near-light test
@@ -335,6 +359,34 @@ def test_no_single_records_next_to_a_light():
     assert (pl.cache("single").coverage(x[~near]) > 0).all()
     assert (pl.cache("multiple").coverage(x) > 0).all()
     assert len(pl.rec["single"]) < len(off.rec["single"])
+
+
+def test_light_clip_keeps_the_glow_under_a_lamp_as_bright_as_its_light():
+    """Under an area lamp the single scattering falls off convexly, and the
+    records just outside the near-light shell, clipped at their full
+    distance to the lamp, extrapolate it too dark (0.75 of what the lamp's
+    own light samples give, on these points); regions held to half that
+    distance (light_clip 0.5) come within a few percent of it (0.96)."""
+    from volcache.core.nee import single_scattering
+    sc = lamp_box(occluder=False)
+    rng = np.random.default_rng(7)
+    # the fog under the lamp (its square [-0.3, 0.3]^2 at z = 1.9, facing down)
+    x = np.c_[rng.uniform(-0.35, 0.35, (4000, 2)), rng.uniform(1.3, 1.84, 4000)]
+    looked = {}
+    for clip in (1.0, 0.5):
+        pl = placer_for(sc, near_light=0.05, light_clip=clip)
+        pl.cover(x)
+        d = light_distances(sc, pl.rec["single"].position)
+        assert (pl.rec["single"].radii[:, 2] <= np.maximum(clip * d, pl.params.r_min
+                                                           / LIGHT_CLIP_FLOOR) * (1 + 1e-9)).all()
+        looked[clip] = pl.cache("single").lookup(x)[0] @ LUMA
+    outside = ~near_lights(sc, x, 0.05)
+    truth, _ = single_scattering(pl.est_single.lights, pl.est_single.caster, pl.geom,
+                                 x[outside], np.random.default_rng(1), 512)
+    truth = truth @ LUMA
+    ratio = {k: float(v[outside].sum() / truth.sum()) for k, v in looked.items()}
+    assert ratio[1.0] < 0.97                  # the bias this guards against is there
+    assert abs(ratio[0.5] - 1.0) < 0.5 * abs(ratio[1.0] - 1.0) and ratio[0.5] > 0.93
 
 
 def test_cache1_skips_the_proxy_and_places_the_same_records():

@@ -164,6 +164,21 @@ def build_parser():
                         "1%% of the scene's diagonal saves most records next to lamps in the "
                         "fog, but may slow placement and darken the fog just outside; "
                         "docs/cache.md §12)")
+    c.add_argument("--light-clip", type=_number(float, 0, 1, lo_open=True,
+                                                what="a fraction in (0, 1]"),
+                   default=d.light_clip, metavar="F",
+                   help="with the single-scattering cache: no record's region reaches farther "
+                        "than F times its distance to a lamp's surface (default: "
+                        f"{d.light_clip:g}, up to the lamp; a lamp's fall-off is convex and "
+                        "first-order records under-estimate it across a region that large: "
+                        "0.5 with --near-light and --error-floor 0.34 renders statues.blend "
+                        "closest to Cycles for the time, docs/cache.md §12)")
+    c.add_argument("--error-floor", type=_number(float, 0, what="a number >= 0"),
+                   default=d.error_floor, metavar="F",
+                   help="the error metric's luminance floor, a fraction of the mean luminance "
+                        f"of each cache's records (default: {d.error_floor:g}); records darker "
+                        "than the floor are sized as if that bright, so dim fog does not fill "
+                        "with small records")
     c.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
                    help="path-trace the fog that surfaces' bounce rays cross instead of taking "
                         "its multiple scattering from the cache where the cache covers it "
@@ -462,7 +477,8 @@ def cmd_render(args):
                         march_stride=args.march_stride, surface_paths=args.surface_paths,
                         single_scattering=args.single_scattering,
                         direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
-                        near_light=args.near_light,
+                        near_light=args.near_light, light_clip=args.light_clip,
+                        error_floor=args.error_floor,
                         radius_min=args.radius_min, radius_max=args.radius_max,
                         load_records=args.load_records)
     settings = core_render.RenderSettings(

@@ -136,6 +136,20 @@ def _annotations():
             subtype='DISTANCE', unit='LENGTH', precision=3,
             description="How close to a lamp's surface the lamps are sampled instead "
                         "of cached (0: 1% of the scene's size)"),
+        "light_clip": FloatProperty(
+            name="Lamp Clip", default=1.0, min=0.05, max=1.0, subtype='FACTOR',
+            description="With Cache single scattering: no record reaches farther than this "
+                        "fraction of its distance to a lamp's surface. The light falls off "
+                        "fast next to a lamp and records under-estimate it across a region "
+                        "as large as that distance: 0.5 brightens the fog around lamps to "
+                        "where it should be, with Sample Lamps Up Close so that the records "
+                        "next to the lamp do not multiply (docs/cache.md section 12)"),
+        "error_floor": FloatProperty(
+            name="Error Floor", default=0.05, min=0.0, max=100.0, soft_max=1.0,
+            description="Records darker than this fraction of their cache's mean are sized "
+                        "as if they were that bright, so dim fog does not fill with small "
+                        "records. With Sample Lamps Up Close the mean falls (the bright "
+                        "records next to lamps are gone): about 0.3 keeps placement as fast"),
         "cache_bounces": BoolProperty(
             name="Cache Bounce Fog", default=True,
             description="Take the light that scatters in the fog along surfaces' bounce "
@@ -229,6 +243,8 @@ CACHE_FIELDS = {
     "surface_paths": "surface_paths",
     "radius_min": "radius_min",
     "radius_max": "radius_max",
+    "light_clip": "light_clip",
+    "error_floor": "error_floor",
 }
 
 

@@ -129,6 +129,7 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         row = sub.row()
         row.active = props.single_scattering == "CACHE" and props.near_light_direct
         row.prop(props, "near_light")
+        sub.prop(props, "light_clip")
         col.prop(props, "cache_bounces")
         col.prop(props, "surface_paths")
         col = layout.column(align=True)
@@ -137,6 +138,7 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(props, "radius_min")
         col.prop(props, "radius_max")
+        col.prop(props, "error_floor")
 
 
 class VOLCACHE_RENDER_PT_output(VolCachePanel, bpy.types.Panel):

@@ -908,6 +908,7 @@ class _Session:
             "point_light_direct_rays": getattr(self, "direct_rays", 0),
             "tail_camera_rays": getattr(self, "tail_rays", 0),
             "near_light": params.near_light,
+            "light_clip": params.light_clip,
             "near_light_points": getattr(self, "near_light_points", 0),
             "near_light_rays": getattr(self, "near_light_rays", 0),
         }
