@@ -51,7 +51,7 @@ def main(argv=None):
             for chunk, floor, place in (configs if rnd % 2 == 0 else configs[::-1]):
                 cached.RENDER_LOOKUP_CHUNK = chunk
                 cached.RENDER_MIN_ENTRIES = floor
-                placement.INDEX_CHUNK = cached.INDEX_CHUNK = place
+                placement.INDEX_CHUNK = place
                 s = RenderSettings(method="cache2-aniso", directions=256, spp=16, seed=1,
                                    threads=a.threads, resolution_scale=a.scale, **kw)
                 t = time.perf_counter()
@@ -61,7 +61,7 @@ def main(argv=None):
                       f"rendering {st['time_rendering']:.2f})", flush=True)
     finally:
         cached.RENDER_LOOKUP_CHUNK, cached.RENDER_MIN_ENTRIES = chunk0, floor0
-        placement.INDEX_CHUNK = cached.INDEX_CHUNK = place0
+        placement.INDEX_CHUNK = place0
     return 0
 
 

@@ -476,29 +476,30 @@ def test_later_sweeps_offer_only_points_of_shrunk_regions():
     assert q_f < q_r
 
 
-@pytest.mark.parametrize("bounds", [None, (np.full(3, -1.5), np.full(3, 1.5))])
-def test_shrunk_regions_are_the_regions_before_shrinking(bounds):
+def test_shrunk_regions_are_the_regions_before_shrinking():
     """cached._Shrunk remembers each shrunk record's region as it was when
-    first seen (for records made later: after the call that made them), and
-    `inside` is exactly the union of those regions (brute force)."""
+    first seen (for records made later: after the call that made them): its
+    pixel mask holds every pixel with a camera ray through such a region
+    (brute force, 6 x 6 rays per pixel), and not the whole frame."""
     from types import SimpleNamespace
-    from volcache.core.cache_index import brute_force_query
     from volcache.core.integrators.cached import _Shrunk
+    from volcache.tests.test_silhouettes import CAM, H, W, hit_pixels
     rng = np.random.default_rng(3)
 
     def recs(n):
         q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
-        return Records(position=rng.uniform(-1, 1, (n, 3)), L=np.ones((n, 3)),
+        return Records(position=rng.uniform(-1, 1, (n, 3)) + [0.0, 1.0, 0.5], L=np.ones((n, 3)),
                        grad=np.zeros((n, 3, 3)), hess=np.zeros((n, 3, 3, 3)),
-                       axes=q, radii=rng.uniform(0.1, 0.4, (n, 3)))
+                       axes=q, radii=rng.uniform(0.3, 0.8, (n, 3)))
 
     placer = SimpleNamespace(rec={k: recs(20) for k in CACHES},
                              stats=SimpleNamespace(shrunk_old=0))
-    sh = _Shrunk(placer, bounds=bounds)
+    sh = _Shrunk(placer, CAM, (W, H))
     old = {k: placer.rec[k].radii.copy() for k in CACHES}
     # a call appends records to "single"; a later one shrinks old and new ones
     placer.rec["single"] = placer.rec["single"].append(recs(10))
     sh.update()
+    assert not sh.pixel_mask().any()           # nothing shrank yet
     old["single"] = placer.rec["single"].radii.copy()
     shrunk = {"single": [2, 25], "multiple": [7]}
     for k, ids in shrunk.items():
@@ -508,16 +509,13 @@ def test_shrunk_regions_are_the_regions_before_shrinking(bounds):
     placer.rec["single"].radii[2] *= 0.5      # shrinking again keeps the first region
     placer.stats.shrunk_old += 1
     sh.update()
-    x = rng.uniform(-1.5, 1.5, (4000, 3))
-    want = np.zeros(len(x), bool)
+    mask = sh.pixel_mask().reshape(H, W)
+    want = np.zeros((H, W), bool)
     for k, ids in shrunk.items():
         r = placer.rec[k]
-        pi, _ = brute_force_query(x, r.position[ids], r.axes[ids], old[k][ids])
-        want[pi] = True
+        want |= hit_pixels(r.position[ids], r.axes[ids], old[k][ids]).any(axis=0)
     assert want.sum() > 20
-    np.testing.assert_array_equal(sh.inside(x), want)
-    if bounds is not None:   # the coverage grids took part
-        assert any(idx._grid.full(x).any() for idx in sh.index.values())
+    assert mask[want].all() and mask.sum() < 0.8 * W * H
 
 
 def test_batches_on_threads_give_the_same_image(monkeypatch):

@@ -102,9 +102,9 @@ import numpy as np
 from ..batches import ordered
 from ..errors import SceneError
 from ..film import Film, PathAccumulator, PreviewThrottle
-from ..interpolation import SPLIT, RadianceCache
+from ..interpolation import RadianceCache
 from ..nee import single_scattering
-from ..placement import CACHES, INDEX_CHUNK, Placer, near_lights, resolve_params
+from ..placement import CACHES, Placer, near_lights, resolve_params
 from ..render import RenderResult
 from ..sampling import PixelStrata, dot, pixel_offsets
 from ..silhouettes import pixel_boxes
@@ -423,21 +423,17 @@ class _DirectLights:
 class _Shrunk:
     """The regions, before shrinking, of the records the neighbour check
     shrank since this object was made (radii only ever shrink, so the first
-    radii seen bound every later region of a record)."""
+    radii seen bound every later region of a record), as the pixel boxes of
+    their silhouettes (`silhouettes.pixel_boxes`): a camera ray whose pixel
+    no box holds cannot reach one."""
 
-    def __init__(self, placer, bounds=None, pool=None, camera=None, size=None):
-        """bounds: the box of the coverage grids that answer `inside` for
-        most points (core/coverage_grid.py); pool: threads to split it on;
-        camera and size (W, H): also keep the regions' pixel boxes
-        (`silhouettes.pixel_boxes`), so that `pixel_mask` can tell the
-        camera rays none of them can reach."""
+    def __init__(self, placer, camera, size):
+        """size: (W, H) of the render."""
         self.placer = placer
-        self.bounds, self.pool = bounds, pool
         self.camera, self.size = camera, size
         self.radii = {k: placer.rec[k].radii.copy() for k in CACHES}
         self.seen = {k: np.zeros(len(placer.rec[k]), bool) for k in CACHES}
         self.n_shrunk = placer.stats.shrunk_old
-        self.index = {}
         self.boxes = []         # pixel boxes of the regions, one array per update
         self._mask = (0, None)  # (boxes it was painted from, mask)
 
@@ -445,7 +441,6 @@ class _Shrunk:
         """After each placement call: note the records that shrank and the
         radii of the new ones (a record made and shrunk within one call
         mattered only to that call's points, which the call covers)."""
-        from ..cache_index import CacheIndex
         changed = self.placer.stats.shrunk_old != self.n_shrunk
         self.n_shrunk = self.placer.stats.shrunk_old
         for k in CACHES:
@@ -455,19 +450,15 @@ class _Shrunk:
                 new = np.nonzero(~self.seen[k] & (rec.radii[:n] < r0).any(axis=1))[0]
                 if len(new):
                     self.seen[k][new] = True
-                    if k not in self.index:
-                        self.index[k] = CacheIndex(grid_bounds=self.bounds, chunk=INDEX_CHUNK)
-                    self.index[k].add(rec.position[new], rec.axes[new], r0[new])
-                    if self.camera is not None:
-                        self.boxes.append(pixel_boxes(self.camera, *self.size,
-                                                      rec.position[new], rec.axes[new], r0[new]))
+                    self.boxes.append(pixel_boxes(self.camera, *self.size,
+                                                  rec.position[new], rec.axes[new], r0[new]))
             if len(rec) > n:
                 self.radii[k] = np.concatenate([r0, rec.radii[n:]])
                 self.seen[k] = np.concatenate([self.seen[k], np.zeros(len(rec) - n, bool)])
 
     def pixel_mask(self):
-        """(W H,) bool: the pixels some region's box holds (needs the
-        camera and size). Safe to call while another thread updates."""
+        """(W H,) bool: the pixels some region's box holds. Safe to call
+        while another thread updates."""
         boxes = list(self.boxes)
         n, mask = self._mask
         if mask is None or n != len(boxes):
@@ -483,18 +474,6 @@ class _Shrunk:
             mask = (acc.cumsum(axis=0).cumsum(axis=1)[:H, :W] > 0).ravel()
             self._mask = (len(boxes), mask)
         return mask
-
-    def inside(self, x):
-        out = np.zeros(len(x), bool)
-        pool = self.pool
-        for idx in self.index.values():
-            if pool is None or len(x) < 2 * SPLIT:
-                out |= idx.covered(x)
-            else:
-                parts = np.array_split(np.arange(len(x)), pool._max_workers)
-                for part, c in zip(parts, pool.map(lambda p: idx.covered(x[p]), parts)):
-                    out[part] |= c
-        return out
 
 
 def _plan(settings, W, H, points_per_ray):
@@ -591,18 +570,18 @@ class _Session:
     # ---- phase 1: place records for every march point of the render. The
     # neighbour check may shrink older records and uncover points of batches
     # already done: sweep again until a sweep shrinks none. A later sweep
-    # offers placement only the points inside a region that shrank since the
-    # previous sweep began (`_Shrunk`): every other point is still covered by
-    # the records that covered it when its batch was placed, so the records
-    # are those of a sweep over all points, for a fraction of the queries.
+    # offers placement only the points whose pixel holds a region that shrank
+    # since the previous sweep began (`_Shrunk`): every point outside those
+    # regions is still covered by the records that covered it when its batch
+    # was placed, so the records are those of a sweep over all points, for a
+    # fraction of the queries.
     def place(self, cancel, every_point=False):
         """every_point: offer placement every point in every sweep (the
         reference the filtered sweeps must reproduce, for tests)."""
         t0 = time.perf_counter()
         placer, plan = self.placer, self.plan
         self.report(0.0, "placing records")
-        shrunk_args = (placer, placer.scene.bounds(), placer.pool, self.scene.camera,
-                       (self.W, self.H))
+        shrunk_args = (placer, self.scene.camera, (self.W, self.H))
         shrunk_now = _Shrunk(*shrunk_args)
         shrunk_before = None
         # the next batch's camera rays and march points are made on a thread
@@ -646,14 +625,14 @@ class _Session:
                     look_m = self._multiple_share(mb, plan[i][0])
                     if shrunk_before is not None and not every_point:
                         # only points whose pixel a shrunk region's box holds
-                        # can be inside one
+                        # can be inside one. They are offered without testing
+                        # which are: placement's own coverage test (the whole
+                        # cache's coverage grid) drops the covered ones for
+                        # less than a test against the shrunk regions cost
+                        # (statues 400x300: 9.8 s for that test, 2.2 s for
+                        # covering what it kept, 63% of the points)
                         pm = shrunk_before.pixel_mask() | shrunk_now.pixel_mask()
                         sel = np.flatnonzero(pm[mb.pixel[mb.ray]])
-                        xs = x[sel]
-                        hit = shrunk_before.inside(xs)
-                        rest = np.flatnonzero(~hit)   # the other test only where needed
-                        hit[rest] = shrunk_now.inside(xs[rest])
-                        sel = sel[hit]
                         x, look_m = x[sel], look_m[sel]
                     # called for every batch: its seeds count calls
                     placer.cover(x, cancel, only={"multiple": look_m})
