@@ -448,10 +448,11 @@ def test_place_records_gives_the_renders_records(tmp_path):
 
 
 def test_later_sweeps_offer_only_points_of_shrunk_regions():
-    """A placement sweep after the first re-offers only the points inside
-    regions the neighbour check shrank (cached._Shrunk), and marches only
-    the batches whose pixel rows those regions reach; the records must be
-    exactly those of sweeps over every point, with fewer coverage queries."""
+    """A placement sweep after the first re-offers only the points whose
+    pixel the box of a region the neighbour check shrank holds
+    (cached._Shrunk), and marches only the batches whose pixel rows those
+    boxes reach; the records must be exactly those of sweeps over every
+    point, with fewer coverage queries."""
     from volcache.core.integrators import cached
     from volcache.volcache_addon.blend_io import load_blend
     sc = load_blend(str(SAMPLES / "statues.blend"))
