@@ -170,9 +170,10 @@ def build_parser():
                    help="with the single-scattering cache: no record's region reaches farther "
                         "than F times its distance to a lamp's surface (default: "
                         f"{d.light_clip:g}, up to the lamp; a lamp's fall-off is convex and "
-                        "first-order records under-estimate it across a region that large: "
-                        "0.5 with --near-light and --error-floor 0.34 renders statues.blend "
-                        "closest to Cycles for the time, docs/cache.md §12)")
+                        "first-order records under-estimate it across a region that large; "
+                        "0.5 with --near-light 0.24 and --error-floor 0.34 gave statues.blend "
+                        "0.37x Cycles' error at equal time; around small lamps it places many "
+                        "more records, docs/cache.md §12)")
     c.add_argument("--error-floor", type=_number(float, 0, what="a number >= 0"),
                    default=d.error_floor, metavar="F",
                    help="the error metric's luminance floor, a fraction of the mean luminance "

@@ -142,8 +142,10 @@ def _annotations():
                         "fraction of its distance to a lamp's surface. The light falls off "
                         "fast next to a lamp and records under-estimate it across a region "
                         "as large as that distance: 0.5 brightens the fog around lamps to "
-                        "where it should be, with Sample Lamps Up Close so that the records "
-                        "next to the lamp do not multiply (docs/cache.md section 12)"),
+                        "where it should be, at the cost of more records next to small "
+                        "lamps; with Sample Lamps Up Close and an Error Floor of 0.34 it "
+                        "gave the statues sample its lowest error for the time (docs/cache.md "
+                        "section 12)"),
         "error_floor": FloatProperty(
             name="Error Floor", default=0.05, min=0.0, max=100.0, soft_max=1.0,
             description="Records darker than this fraction of their cache's mean are sized "
