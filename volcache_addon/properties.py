@@ -151,7 +151,8 @@ def _annotations():
             description="Records darker than this fraction of their cache's mean are sized "
                         "as if they were that bright, so dim fog does not fill with small "
                         "records. With Sample Lamps Up Close the mean falls (the bright "
-                        "records next to lamps are gone): about 0.3 keeps placement as fast"),
+                        "records next to lamps are gone): on the statues sample 0.34 kept "
+                        "placement as fast as without it"),
         "cache_bounces": BoolProperty(
             name="Cache Bounce Fog", default=True,
             description="Take the light that scatters in the fog along surfaces' bounce "

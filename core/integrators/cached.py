@@ -570,11 +570,11 @@ class _Session:
     # ---- phase 1: place records for every march point of the render. The
     # neighbour check may shrink older records and uncover points of batches
     # already done: sweep again until a sweep shrinks none. A later sweep
-    # offers placement only the points whose pixel holds a region that shrank
-    # since the previous sweep began (`_Shrunk`): every point outside those
-    # regions is still covered by the records that covered it when its batch
-    # was placed, so the records are those of a sweep over all points, for a
-    # fraction of the queries.
+    # offers placement only the points under the pixel boxes of the regions
+    # that shrank since the previous sweep began (`_Shrunk`): every point
+    # outside those regions is still covered by the records that covered it
+    # when its batch was placed, so the records are those of a sweep over
+    # all points, for a fraction of the queries.
     def place(self, cancel, every_point=False):
         """every_point: offer placement every point in every sweep (the
         reference the filtered sweeps must reproduce, for tests)."""
