@@ -511,12 +511,18 @@ def test_shrunk_regions_are_the_regions_before_shrinking():
     placer.stats.shrunk_old += 1
     sh.update()
     mask = sh.pixel_mask().reshape(H, W)
-    want = np.zeros((H, W), bool)
+    want = {}
     for k, ids in shrunk.items():
         r = placer.rec[k]
-        want |= hit_pixels(r.position[ids], r.axes[ids], old[k][ids]).any(axis=0)
-    assert want.sum() > 20
-    assert mask[want].all() and mask.sum() < 0.8 * W * H
+        want[k] = hit_pixels(r.position[ids], r.axes[ids], old[k][ids]).any(axis=0)
+        # each cache's own mask: the place's later sweep offers a cache only those
+        assert sh.pixel_mask(k).reshape(H, W)[want[k]].all(), k
+    both = want["single"] | want["multiple"]
+    assert both.sum() > 20 and (want["single"] & ~want["multiple"]).any()
+    assert mask[both].all() and mask.sum() < 0.8 * W * H
+    # the caches' masks are their own: single regions reach pixels multiple ones do not
+    assert (sh.pixel_mask("single") & ~sh.pixel_mask("multiple")).any()
+    np.testing.assert_array_equal(sh.pixel_mask(), sh.pixel_mask("single") | sh.pixel_mask("multiple"))
 
 
 def test_batches_on_threads_give_the_same_image(monkeypatch):

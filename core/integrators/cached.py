@@ -434,8 +434,10 @@ class _Shrunk:
         self.radii = {k: placer.rec[k].radii.copy() for k in CACHES}
         self.seen = {k: np.zeros(len(placer.rec[k]), bool) for k in CACHES}
         self.n_shrunk = placer.stats.shrunk_old
-        self.boxes = []         # pixel boxes of the regions, one array per update
-        self._mask = (0, None)  # (boxes it was painted from, mask)
+        # per cache: pixel boxes of the regions, one array per update, and
+        # (boxes it was painted from, mask)
+        self.boxes = {k: [] for k in CACHES}
+        self._mask = {k: (0, None) for k in CACHES}
 
     def update(self):
         """After each placement call: note the records that shrank and the
@@ -450,17 +452,19 @@ class _Shrunk:
                 new = np.nonzero(~self.seen[k] & (rec.radii[:n] < r0).any(axis=1))[0]
                 if len(new):
                     self.seen[k][new] = True
-                    self.boxes.append(pixel_boxes(self.camera, *self.size,
-                                                  rec.position[new], rec.axes[new], r0[new]))
+                    self.boxes[k].append(pixel_boxes(self.camera, *self.size,
+                                                     rec.position[new], rec.axes[new], r0[new]))
             if len(rec) > n:
                 self.radii[k] = np.concatenate([r0, rec.radii[n:]])
                 self.seen[k] = np.concatenate([self.seen[k], np.zeros(len(rec) - n, bool)])
 
-    def pixel_mask(self):
-        """(W H,) bool: the pixels some region's box holds. Safe to call
-        while another thread updates."""
-        boxes = list(self.boxes)
-        n, mask = self._mask
+    def pixel_mask(self, cache=None):
+        """(W H,) bool: the pixels some region's box holds (of `cache`, or of
+        either). Safe to call while another thread updates."""
+        if cache is None:
+            return self.pixel_mask(CACHES[0]) | self.pixel_mask(CACHES[1])
+        boxes = list(self.boxes[cache])
+        n, mask = self._mask[cache]
         if mask is None or n != len(boxes):
             W, H = self.size
             b = np.concatenate(boxes) if boxes else np.zeros((0, 4), np.int64)
@@ -472,7 +476,7 @@ class _Shrunk:
             np.add.at(acc, (b[:, 3] + 1, b[:, 0]), -1)
             np.add.at(acc, (b[:, 3] + 1, b[:, 1] + 1), 1)
             mask = (acc.cumsum(axis=0).cumsum(axis=1)[:H, :W] > 0).ravel()
-            self._mask = (len(boxes), mask)
+            self._mask[cache] = (len(boxes), mask)
         return mask
 
 
@@ -631,11 +635,18 @@ class _Session:
                         # less than a test against the shrunk regions cost
                         # (statues 400x300: 9.8 s for that test, 2.2 s for
                         # covering what it kept, 63% of the points)
-                        pm = shrunk_before.pixel_mask() | shrunk_now.pixel_mask()
-                        sel = np.flatnonzero(pm[mb.pixel[mb.ray]])
-                        x, look_m = x[sel], look_m[sel]
+                        # and each cache only those under its own regions' boxes
+                        pix = mb.pixel[mb.ray]
+                        want = {k: (shrunk_before.pixel_mask(k) | shrunk_now.pixel_mask(k))[pix]
+                                for k in CACHES}
+                        sel = np.flatnonzero(want["single"] | want["multiple"])
+                        x = x[sel]
+                        only = {"single": want["single"][sel],
+                                "multiple": look_m[sel] & want["multiple"][sel]}
+                    else:
+                        only = {"multiple": look_m}
                     # called for every batch: its seeds count calls
-                    placer.cover(x, cancel, only={"multiple": look_m})
+                    placer.cover(x, cancel, only=only)
                     shrunk_now.update()
                     self.report((i + 1) / len(plan), "placing records")
                 if placer.stats.shrunk_old == shrunk or self.sweeps >= MAX_SWEEPS:
