@@ -629,13 +629,13 @@ class _Session:
                     look_m = self._multiple_share(mb, plan[i][0])
                     if shrunk_before is not None and not every_point:
                         # only points whose pixel a shrunk region's box holds
-                        # can be inside one. They are offered without testing
-                        # which are: placement's own coverage test (the whole
-                        # cache's coverage grid) drops the covered ones for
-                        # less than a test against the shrunk regions cost
-                        # (statues 400x300: 9.8 s for that test, 2.2 s for
-                        # covering what it kept, 63% of the points)
-                        # and each cache only those under its own regions' boxes
+                        # can be inside one, and each cache is offered only
+                        # those under its own regions' boxes. They are offered
+                        # without testing which are inside: placement's own
+                        # coverage test (the whole cache's coverage grid) drops
+                        # the covered ones for less than that test cost
+                        # (statues 400x300: 9.8 s for it, 2.2 s for covering
+                        # what it kept, 63% of the points)
                         pix = mb.pixel[mb.ray]
                         want = {k: (shrunk_before.pixel_mask(k) | shrunk_now.pixel_mask(k))[pix]
                                 for k in CACHES}
