@@ -821,11 +821,7 @@ class RecordEstimator:
                 c = np.nonzero(closer)[0]
                 t_e[c] = tl[c]
                 Le[c] = Ll
-                if hasattr(light, "n"):        # area light: its plane
-                    n_e[c] = light.n
-                else:                          # sphere light: radial
-                    q = o[c] + d[c] * tl[c, None] - light.c
-                    n_e[c] = q / np.linalg.norm(q, axis=1, keepdims=True)
+                n_e[c] = light.normal_at(o[c], o[c] + d[c] * tl[c, None])
         if self.tri_emissive is not None and hit.any():
             em = np.zeros(P_N, bool)
             em[hit] = self.tri_emissive[hits.tri[hit]]

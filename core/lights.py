@@ -35,7 +35,8 @@ import numpy as np
 from .raycast import scene_bounds
 from .sampling import (INV_4PI, INV_PI, concentric_disk, cone_pdf, cosine_hemisphere,
                        div_rows, dot, dotv, luminance, norm3, one_minus_cos_from_sin2, outer3,
-                       rows, set_rows, smoothstep, uniform_cone, uniform_sphere, uniform_triangle)
+                       rows, set_rows, smoothstep, to_world, uniform_cone, uniform_sphere,
+                       uniform_triangle)
 
 
 def _unit_towards(w):
@@ -227,6 +228,10 @@ class AreaSampler(_Light):
         ok &= inside
         return np.where(ok, t, np.inf), self.Le
 
+    def normal_at(self, o, q):
+        """The emitting side's normal at hit points q (seen from origins o)."""
+        return np.broadcast_to(self.n, q.shape)
+
     def pdf_hit(self, o, d, t, n):
         """Solid-angle pdf of the direction d from o (normal n, unused) hitting
         the light at t."""
@@ -241,11 +246,10 @@ class AreaSampler(_Light):
         return area
 
 
-class SphereSampler(_Light):
-    """Sphere of uniform radiance. From outside it samples the cone the sphere
-    subtends; from inside (Cycles lets the inner side emit too) it samples the
-    cosine hemisphere at surfaces and the sphere in media, and rays leaving
-    the inside hit the far side."""
+class _RoundLight(_Light):
+    """A point light with radius r and radiance Le about its centre c (a
+    sphere or Soft Falloff's facing disk): far away both are a point of
+    intensity Le pi r^2 (P / 4 pi)."""
 
     hittable = True
 
@@ -257,6 +261,13 @@ class SphereSampler(_Light):
 
     def power(self, radius):
         return luminance(self.Le) * 4.0 * np.pi ** 2 * self.r ** 2
+
+
+class SphereSampler(_RoundLight):
+    """Sphere of uniform radiance. From outside it samples the cone the sphere
+    subtends; from inside (Cycles lets the inner side emit too) it samples the
+    cosine hemisphere at surfaces and the sphere in media, and rays leaving
+    the inside hit the far side."""
 
     def _one_minus_cos(self, p):
         w = self.c - p
@@ -291,6 +302,10 @@ class SphereSampler(_Light):
         L = np.broadcast_to(self.Le, (len(p), 3)).copy()
         return wi, dist, L, pdf
 
+    def normal_at(self, o, q):
+        """The sphere's outward normal at hit points q (seen from origins o)."""
+        return _unit_towards(q - self.c)[0]
+
     def intersect(self, o, d, tmax):
         """Near side from outside, far side from inside (as Cycles'
         ray_sphere_intersect)."""
@@ -306,6 +321,53 @@ class SphereSampler(_Light):
     def pdf_hit(self, o, d, t, n):
         omc, outside, _ = self._one_minus_cos(o)
         return np.where(outside, cone_pdf(np.maximum(omc, 1e-300)), self._inside_pdf(d, n))
+
+
+class FacingDiskSampler(_RoundLight):
+    """Cycles' point light with radius and Soft Falloff on: a disk of radius
+    r and uniform radiance about the light's centre c whose normal points
+    from c toward the point it lights, so its geometry depends on that
+    point (Cycles' point_light_sample / point_light_intersect: the disk
+    faces the shading point, and a ray's origin when a ray finds it).
+    Sampled uniformly by area: pdf = t^2 / (pi r^2 cos), cos the angle at
+    the disk between its normal and the direction back to the point."""
+
+    def normal_at(self, o, q):
+        """The disk's normal as seen from origins o: from c toward o."""
+        return _unit_towards(o - self.c)[0]
+
+    def _pdf(self, t, cos):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pdf = t * t / (np.pi * self.r * self.r * cos)
+        return np.where((cos > 0) & (t > 0), pdf, 0.0)
+
+    def sample(self, p, n, u):
+        axis, d, _ = _unit_towards(self.c - p)       # toward the light: -(disk normal)
+        disk = concentric_disk(u) * self.r
+        # a point of the disk: the frame about `axis` (any frame: the disk is round)
+        local = np.column_stack([disk, np.zeros(len(p))])
+        y = self.c + to_world(local, np.where(d[:, None] > 0, axis, [[0.0, 0.0, 1.0]]))
+        wi, t, _ = _unit_towards(y - p)
+        pdf = np.where(d > 0, self._pdf(t, dot(axis, wi)), 0.0)
+        L = np.broadcast_to(self.Le, (len(p), 3)).copy()
+        return wi, t, L, pdf
+
+    def intersect(self, o, d, tmax):
+        """The disk facing each ray's origin (Cycles' ray_disk_intersect with
+        the normal from c toward the origin)."""
+        w = self.c - o
+        dist = norm3(w)
+        # the plane through c perpendicular to w: t (d . w) = |w|^2
+        dw = dot(d, w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = dist * dist / dw
+            q = o + d * t[:, None] - self.c
+        ok = (dw > 0) & (dist > 0) & (t > 0) & (t < tmax) & (dot(q, q) <= self.r * self.r)
+        return np.where(ok, t, np.inf), self.Le
+
+    def pdf_hit(self, o, d, t, n):
+        axis = _unit_towards(self.c - o)[0]
+        return self._pdf(t, dot(axis, d))
 
 
 class PointSampler(_Light):
@@ -486,8 +548,8 @@ class MeshLight(_Light):
         return self.pdf_area_by_tri[tri] * t * t / np.maximum(cos_l, 1e-300)
 
 
-_SAMPLERS = {"area": AreaSampler, "sphere": SphereSampler, "point": PointSampler,
-             "spot": SpotSampler, "sun": SunSampler}
+_SAMPLERS = {"area": AreaSampler, "sphere": SphereSampler, "soft_point": FacingDiskSampler,
+             "point": PointSampler, "spot": SpotSampler, "sun": SunSampler}
 
 
 class LightSet:
@@ -528,7 +590,8 @@ class LightSet:
         # infinite variance in pixels that see the light); area and sphere
         # lights too, toward their centres (the in-scattering next to them is
         # bounded but steep: free-flight points rarely land there)
-        self.equiangular = np.array([isinstance(l, (PointSampler, AreaSampler, SphereSampler))
+        self.equiangular = np.array([isinstance(l, (PointSampler, AreaSampler, SphereSampler,
+                                                    FacingDiskSampler))
                                      for l in self.lights], bool)
         # the equiangular lights rays can hit: their columns in the tracer's
         # per-path equiangular pdf ratios (MIS of phase-sampled hits)

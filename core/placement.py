@@ -365,7 +365,8 @@ def _seed(*parts):
 def light_distances(scene, x, within=np.inf):
     """Distance from points x (n, 3) to the nearest surface of a light rays
     pass through (area lights: their polygon, bounded by its rectangle;
-    sphere lights: their sphere), inf without such lights. With `within`,
+    sphere lights and soft point lights: their sphere), inf without such
+    lights. With `within`,
     points farther than that from every light may get inf instead of their
     distance (a bounding-sphere test first: march points are millions)."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
@@ -377,7 +378,11 @@ def light_distances(scene, x, within=np.inf):
             if not (lu > 0 and lv > 0):
                 continue
             bound = 0.5 * np.hypot(lu, lv)
-        elif light.kind == "sphere":
+        elif light.kind in ("sphere", "soft_point"):
+            # a soft point light's disk faces x, so its nearest point is the
+            # centre; its sphere is the scale of its near field all the same
+            # (world_fog, its lamp made soft, 80x60, eps 0.1: VolumeSingle 12%
+            # bright about the lamp with the centre, 4% with the sphere)
             bound = float(light.radius)
         else:
             continue
@@ -387,7 +392,7 @@ def light_distances(scene, x, within=np.inf):
             b = np.clip(q @ (v / lv), -lv / 2, lv / 2)
             dist = np.linalg.norm(q - a[:, None] * (u / lu) - b[:, None] * (v / lv), axis=1)
         else:
-            dist = np.abs(np.linalg.norm(q, axis=1) - light.radius)
+            dist = np.abs(np.linalg.norm(q, axis=1) - bound)
         out[i] = np.minimum(out[i], dist)
     return out
 

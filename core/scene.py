@@ -168,6 +168,29 @@ class SphereLight:
 
 
 @dataclass
+class SoftPointLight:
+    """A point light with radius > 0 and Cycles' Soft Falloff on (Blender's
+    default): a disk of radius r and uniform radiance P / (4 pi^2 r^2) times
+    colour, centred on the light and facing whatever it lights (each shading
+    point, each ray's origin). Far away it is the sphere's (and the point
+    light's) P / (4 pi d^2); at distance d on its axis the irradiance is
+    P / (4 pi (d^2 + r^2)), finite at the centre."""
+
+    position: np.ndarray
+    radius: float
+    radiance: np.ndarray
+    name: str = ""
+
+    kind = "soft_point"
+
+    def __post_init__(self):
+        self.position, self.radiance = _vec(self.position), _vec(self.radiance)
+        self.radius = float(self.radius)
+        if not self.radius > 0:
+            raise SceneError(f"soft point light '{self.name}' needs a radius > 0")
+
+
+@dataclass
 class PointLight:
     """A delta point light of radiant intensity `intensity` (W/sr, RGB)."""
 
@@ -221,7 +244,8 @@ class SunLight:
         self.angle = float(self.angle)
 
 
-LIGHT_TYPES = {c.kind: c for c in (AreaLight, SphereLight, PointLight, SpotLight, SunLight)}
+LIGHT_TYPES = {c.kind: c for c in (AreaLight, SphereLight, SoftPointLight, PointLight, SpotLight,
+                                   SunLight)}
 
 
 # --------------------------------------------------------------------------- medium

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from volcache.core.errors import SceneError
-from volcache.core.scene import AreaLight, PointLight, SphereLight, SpotLight, SunLight
+from volcache.core.scene import (AreaLight, PointLight, SoftPointLight, SphereLight, SpotLight,
+                                 SunLight)
 from volcache.volcache_addon import blend_io
 from volcache.volcache_addon.export import export_scene, signed_volume
 
@@ -509,16 +510,18 @@ def test_point_light_intensity_with_exposure_and_colour(bpy):
                                rtol=1e-6)
 
 
-def test_sphere_light_radiance_and_soft_falloff_warning(bpy):
+def test_point_light_radius_is_a_sphere_or_with_soft_falloff_a_facing_disk(bpy):
     add_light(bpy, "POINT", energy=50.0, shadow_soft_size=0.3, use_soft_falloff=False)
     s = export(bpy)
     l = only_light(s, SphereLight)
     assert l.radius == pytest.approx(0.3)
     np.testing.assert_allclose(l.radiance, 50 / (4 * math.pi ** 2 * 0.09), rtol=1e-6)
-    assert not any("Soft Falloff" in w for w in s.warnings)
-    bpy.data.lights["L"].use_soft_falloff = True
+    bpy.data.lights["L"].use_soft_falloff = True      # Blender's default
     s = export(bpy)
-    assert any("'L'" in w and "Soft Falloff" in w for w in s.warnings)
+    l = only_light(s, SoftPointLight)
+    assert l.radius == pytest.approx(0.3)
+    np.testing.assert_allclose(l.radiance, 50 / (4 * math.pi ** 2 * 0.09), rtol=1e-6)
+    assert not any("Soft Falloff" in w for w in s.warnings)
 
 
 def test_light_temperature_and_normalize_off(bpy):

@@ -10,8 +10,8 @@ from volcache.core.raycast import RayCaster
 from volcache.core.sampling import (dot, equiangular_invert, equiangular_pdf, equiangular_sample,
                                     equiangular_setup,
                                     uniform_sphere)
-from volcache.core.scene import (AreaLight, Camera, PointLight, Scene, SphereLight, SpotLight,
-                                 SunLight)
+from volcache.core.scene import (AreaLight, Camera, PointLight, Scene, SoftPointLight, SphereLight,
+                                 SpotLight, SunLight)
 
 N = 200_000
 
@@ -145,6 +145,52 @@ def test_sphere_lights_its_inside_like_cycles():
     assert t[0] == pytest.approx(1.0)
 
 
+# --------------------------------------------------------------------------- soft point
+
+def test_soft_point_irradiance_is_a_disk_facing_the_point():
+    """Cycles' Soft Falloff: a disk of the sphere's radiance facing the
+    shading point. On a surface facing the light at distance d that is the
+    disk's on-axis irradiance L pi r^2 / (d^2 + r^2) (the sphere's is
+    L pi r^2 / d^2), finite even inside the radius; tilted by a, the disk
+    still faces the point, so the irradiance is that times cos a."""
+    r, Le = 0.5, np.array([3.0, 2.0, 1.0])
+    s = only(scene_with([SoftPointLight((0, 0, 2.0), r, Le)]))
+    for d in (2.0, 0.6, 0.2):
+        p = np.array([0, 0, 2.0 - d])
+        for a in (0.0, 0.4):
+            n = np.array([np.sin(a), 0, np.cos(a)])
+            est, err = irradiance(s, p, n)
+            exact = Le * np.pi * r * r / (d * d + r * r) * np.cos(a)
+            assert np.all(np.abs(est - exact) < 5 * err + 1e-12), (d, a, est, exact)
+            sphere = Le * np.pi * r * r / (d * d) * np.cos(a)
+            if d < 1.0:     # the sphere would be far off here (and inside it at 0.2)
+                assert np.all(np.abs(est - sphere) > 20 * err)
+    # in a medium (fluence): the disk's solid angle 2 pi (1 - d / sqrt(d^2 + r^2))
+    d = 0.7
+    est, err = irradiance(s, np.array([0.0, d, 2.0]), np.zeros(3))
+    exact = Le * 2 * np.pi * (1 - d / np.hypot(d, r))
+    assert np.all(np.abs(est - exact) < 5 * err + 1e-12)
+
+
+def test_soft_point_rays_find_the_disk_facing_their_origin():
+    s = only(scene_with([SoftPointLight((0, 0, 2.0), 0.5, (1, 1, 1))]))
+    o = np.array([[0, 0, 0.0], [3.0, 0, 2.0], [0.45, 0, 0.0], [0.55, 0, 0.0], [0, 0, 4.0]])
+    c = np.array([0, 0, 2.0])
+    d = np.array([[0, 0, 1.0], [-1.0, 0, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, -1.0]])
+    t, _ = s.intersect(o, d, np.full(len(o), np.inf))
+    # the disk faces each origin: through its centre from below, from the side
+    # and from above alike; a vertical ray from (0.45, 0, 0) crosses the disk
+    # tilted toward that origin inside its radius, one from 0.55 misses it
+    np.testing.assert_allclose(t[[0, 1, 4]], [2.0, 3.0, 2.0])
+    q = o[2] + t[2] * d[2] - c
+    w = (c - o[2]) / np.linalg.norm(c - o[2])
+    assert abs(q @ w) < 1e-12 and np.linalg.norm(q) <= 0.5
+    assert np.isinf(t[3])
+    # away from the light: no hit
+    t, _ = s.intersect(np.zeros((1, 3)), np.array([[0, 0, -1.0]]), np.full(1, np.inf))
+    assert np.isinf(t[0])
+
+
 # --------------------------------------------------------------------------- sun, background
 
 def test_sun_cone_irradiance_is_the_given_irradiance():
@@ -232,13 +278,17 @@ def hit_pdf(light, o, d, n):
 
 
 @pytest.mark.parametrize("case", ["rect", "ellipse", "sphere_out", "sphere_in_surface",
-                                  "sphere_in_medium"])
+                                  "sphere_in_medium", "soft_point", "soft_point_inside"])
 def test_hittable_pdf_sampled_equals_evaluated(case):
     rng = np.random.default_rng(1)
     M = 5000
     if case in ("rect", "ellipse"):
         light = tilted_area("rectangle" if case == "rect" else "ellipse")[0]
         p, n = np.array([0.2, 0.1, 0.0]), np.array([0, 0, 1.0])
+    elif case.startswith("soft_point"):
+        light = SoftPointLight((0.3, -0.2, 2.0), 0.4, (1, 1, 1))
+        p = np.array([0.0, 0.0, 1.8 if case == "soft_point_inside" else 0.0])
+        n = np.zeros(3)
     else:
         light = SphereLight((0, 0, 2.0), 0.4 if case == "sphere_out" else 3.0, (1, 1, 1))
         p = np.zeros(3)
@@ -253,13 +303,15 @@ def test_hittable_pdf_sampled_equals_evaluated(case):
     np.testing.assert_allclose(pe, pdf[ok], rtol=1e-7)
 
 
-@pytest.mark.parametrize("case", ["rect", "ellipse", "sphere_out"])
+@pytest.mark.parametrize("case", ["rect", "ellipse", "sphere_out", "soft_point"])
 def test_hittable_pdf_integrates_to_one(case):
     """E over uniform directions of 4 pi pdf(d) 1(d hits the light) = 1."""
     rng = np.random.default_rng(2)
     M = 400_000
     if case == "sphere_out":
         light = SphereLight((0, 0, 1.0), 0.5, (1, 1, 1))
+    elif case == "soft_point":
+        light = SoftPointLight((0, 0, 1.0), 0.5, (1, 1, 1))
     else:
         light = tilted_area("rectangle" if case == "rect" else "ellipse")[0]
     s = only(scene_with([light]))

@@ -23,6 +23,7 @@ filter_width 1): the pixel average the path tracer computes. (filter_width
 edges differ from any pixel-area estimate.)
 """
 
+import dataclasses
 import math
 import os
 
@@ -32,7 +33,7 @@ import pytest
 from volcache.core.render import RenderSettings, render
 from volcache.tests.conftest import compare, cycles_box, passes
 from volcache.core.scene import (AreaLight, Bounces, Camera, Medium, PointLight, Scene,
-                                 SphereLight, SpotLight, SunLight)
+                                 SoftPointLight, SphereLight, SpotLight, SunLight)
 
 pytestmark = pytest.mark.slow
 
@@ -50,7 +51,7 @@ SKY = (0.3, 0.4, 0.5)
 # A sun or a sky gets no light through a World volume in Cycles (the path to
 # them is infinite), so those cases put the medium in a box.
 CASES = {"area_rect": "world", "area_disk": "world", "point_radius": "world",
-         "point_0": "world", "spot": "world", "sun_0": "box", "sun_cone": "box",
+         "point_soft": "world", "point_0": "world", "spot": "world", "sun_0": "box", "sun_cone": "box",
          "mesh": "world", "background": "box"}
 
 _RENDERS = {}
@@ -191,6 +192,12 @@ def build(bpy, kind, medium):
             lights.append(SphereLight(M[:3, 3], r, col * P / (4 * math.pi ** 2 * r * r)))
         else:
             lights.append(PointLight(M[:3, 3], col * P / (4 * math.pi)))
+    elif kind == "point_soft":
+        # Soft Falloff on (Blender's default): a disk of the sphere's radiance
+        # facing each point it lights
+        P, r = 150.0, 0.5
+        M = lamp("POINT", (0.8, -0.6, 2.0), energy=P, shadow_soft_size=r, use_soft_falloff=True)
+        lights.append(SoftPointLight(M[:3, 3], r, col * P / (4 * math.pi ** 2 * r * r)))
     elif kind == "spot":
         P, size, blend = 300.0, math.radians(50), 0.3
         loc = Vector((0.5, -1.5, 2.5))
@@ -388,3 +395,20 @@ def test_criterion_rejects_wrong_factors(kind, bpy_empty, tmp_path):
     assert passes(compare(c1, c2, v1, v2))
     for f in (math.pi, 1 / math.pi, 4 * math.pi, 1 / (4 * math.pi), 1.05):
         assert not passes(compare(c1, c2, v1 * f, v2 * f)), f"factor {f:g} went unnoticed"
+
+
+def test_soft_falloff_is_not_the_sphere(bpy_empty, tmp_path):
+    """The point light with Soft Falloff rendered as the sphere of the same
+    radius and radiance (what VolCache did before it had the facing disk)
+    fails the comparison with Cycles that the disk passes: the sphere is
+    brighter near the lamp (L pi r^2 / d^2 against L pi r^2 / (d^2 + r^2) on
+    a surface facing it)."""
+    core, _, c1, c2, _, _ = renders(bpy_empty, "point_soft", tmp_path)
+    (soft,) = core.lights
+    sphere = dataclasses.replace(core, lights=[SphereLight(soft.position, soft.radius,
+                                                           soft.radiance)])
+    s1, s2 = (render(sphere, RenderSettings(spp=SPP_PT, seed=s)).combined[..., :3]
+              .astype(np.float64) for s in (1, 2))
+    fig = compare(c1, c2, s1, s2)
+    print(f"\npoint_soft as a sphere: mean VolCache/Cycles {np.round(fig['mean_ratio'], 4)}")
+    assert not passes(fig)

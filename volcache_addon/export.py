@@ -21,7 +21,8 @@ Conventions confirmed here against Cycles renders (bpy 5.0.1):
   by `temperature_color`.
 - A point light with radius and `use_soft_falloff` off is a sphere of radiance
   P / (4 pi^2 r^2); with soft falloff on (Blender's default) Cycles uses a
-  disk of the same radiance facing each shading point instead (warned).
+  disk of the same radiance and radius facing each shading point instead
+  (`SoftPointLight`).
 - A mesh without material renders as Cycles' default surface, a Principled
   BSDF with base colour 0.8 (so: grey 0.8 Lambertian plus a specular lobe,
   warned). A material whose output has nothing linked, or no output node,
@@ -42,8 +43,8 @@ import math
 import numpy as np
 
 from ..core.errors import SceneError
-from ..core.scene import (AreaLight, Bounces, Camera, Medium, PointLight, Scene, SphereLight,
-                          SpotLight, SunLight)
+from ..core.scene import (AreaLight, Bounces, Camera, Medium, PointLight, Scene, SoftPointLight,
+                          SphereLight, SpotLight, SunLight)
 
 # Albedo Lambertian stands in for Cycles' default surface (Principled BSDF,
 # base colour 0.8) and for materials without a node tree.
@@ -516,11 +517,11 @@ def _export_light(obj, M, warn, exposure, world_medium):
             inten = power * color * (1 / (4 * math.pi) if normalize else 1 / math.pi)
             return SpotLight(pos, -col[2], inten, cos_half, smooth, name=obj.name)
         if r > 0:
-            if getattr(L, "use_soft_falloff", False):
-                warn.add(f"{where}: 'Soft Falloff' is on, so Cycles renders it as a disk "
-                         "facing each shading point; VolCache uses a sphere (the same far "
-                         "away, brighter within a few radii). Untick Soft Falloff for parity")
             rad = power * color * (1 / (4 * math.pi ** 2 * r * r) if normalize else 1 / math.pi)
+            if getattr(L, "use_soft_falloff", False):
+                # Cycles' soft falloff: a disk of the sphere's radiance facing
+                # each point it lights (is_sphere off in Cycles' kernel)
+                return SoftPointLight(pos, r, rad, name=obj.name)
             return SphereLight(pos, r, rad, name=obj.name)
         inten = power * color * (1 / (4 * math.pi) if normalize else 1 / math.pi)
         return PointLight(pos, inten, name=obj.name)
