@@ -82,7 +82,11 @@ def test_points_outside_the_box_or_not_finite_are_left_to_the_index():
     grid = CoverageGrid(*BOX, cells=1 << 12)
     grid.add(np.full((1, 3), 0.5), np.eye(3)[None], np.full((1, 3), 2.0))   # covers the box
     assert grid.full(np.array([[0.5, 0.5, 0.5]])).all()
-    out = np.array([[-0.01, 0.5, 0.5], [0.5, 1.01, 0.5], [np.nan, 0.5, 0.5], [np.inf, 0, 0]])
+    # past the grid's last cell (which may reach a little past the box: the
+    # cell size is a cube root, 16 or 17 cells per axis here by the platform)
+    top = float(grid.lo[1] + grid.shape[1] * grid.h)
+    out = np.array([[-0.01, 0.5, 0.5], [0.5, top + 0.01, 0.5], [np.nan, 0.5, 0.5],
+                    [np.inf, 0, 0]])
     assert not grid.full(out).any()
 
 
