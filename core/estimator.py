@@ -64,6 +64,10 @@ Derivatives (biased, consistent; `proxy.py`):
   ε 0.5 / 1.5, 0.25 / 0.75 and 0.1 / 0.3 the multiple cache went from
   162 / 134 / 213 records to 33 / 44 / 76, its RMSE from 2.75 / 3.38 /
   2.18e-3 to 3.29 / 3.69 / 2.35e-3 (docs/cache.md §7.7).
+- light objects with `emitter_cv` (an option, off): the unoccluded light's
+  area-measure derivatives on the grid rays that find it, plus the proxy's
+  change by occlusion (`_light_cv`); the proxy alone loses a small light's
+  outline (docs/cache.md §13).
 - delta lights: closed-form value, gradient and Hessian of the unoccluded
   σ_s/(4π) I(ω) T/d² (spot falloff included), times the shadow ray's
   visibility; their occlusion is not differentiated (docs/derivatives.md
@@ -85,6 +89,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import nee, proxy
+from .derivatives.area_measure import area_sample_hessian
 from .errors import SceneError
 from .lights import LightSet, MeshLight, PointSampler, SpotSampler, SunSampler
 from .sampling import INV_4PI, INV_PI, cosine_hemisphere, dot, uniform_sphere
@@ -154,6 +159,11 @@ class EstimatorSettings:
       and the medium's cells) and keeps the Jarosz 2008 baseline and the
       delta lights' closed forms: what cache1 uses, so that the baseline
       does not pay for cache2's Hessians in a timed comparison;
+    emitter_cv: the single cache's derivatives from light objects (area,
+      sphere, soft point) as the unoccluded light's area-measure gradient
+      and Hessian plus the proxy's change by occlusion (the proxy of the
+      grid rays against the proxy of the same rays with nothing in the way,
+      `_light_cv`); off (the default): the proxy alone, as the paper;
     multiple: False skips the multiple-scattering cache (left at zero);
     batch: march points per batch (memory bound)."""
 
@@ -167,6 +177,7 @@ class EstimatorSettings:
     medium_mode: str = "volume-cv"
     derivatives: bool = True
     proxy: bool = True
+    emitter_cv: bool = False
     multiple: bool = True
     batch: int = 1 << 19
     threads: int = 0
@@ -259,7 +270,7 @@ class _Batch:
     """A batch's grid rays, end points and march values (the derivatives' inputs)."""
 
     PER_RAY = ("d", "hit", "t_s", "T_s", "n_f", "m_end", "t_e", "fin_e", "Le", "T_e", "n_e",
-               "Lr")                                  # (P N, ...), grouped by point
+               "Lr", "t_u", "fin_u", "Le_u", "T_u", "n_u")   # (P N, ...), grouped by point
     PER_POINT = ("x0", "R", "dg", "dh", "tk", "mu", "Tk", "live", "TJ", "Jw", "keep", "pk_")
 
     def __init__(self, **kw):
@@ -765,11 +776,16 @@ class RecordEstimator:
         # ---- derivatives (their inputs, kept for `_derivatives`)
         ta, ca = time.perf_counter(), time.process_time()
         t_e, Le, n_e, T_e, fin_e = self._emitters(o, d, hit, hits, t_s, T_s, n_geo)
+        cv = {}
+        if self.settings.proxy and self.settings.emitter_cv and self.lights.hittable:
+            t_u, Le_u, n_u, T_u, fin_u = self._light_hits(o, d)
+            if fin_u.any():
+                cv = dict(t_u=t_u, fin_u=fin_u, Le_u=Le_u, T_u=T_u, n_u=n_u)
         stats["time_proxy"] += time.perf_counter() - ta
         stats["cpu_proxy"] += time.process_time() - ca
         ctx = _Batch(x0=x0, R=R, d=d, hit=hit, t_s=t_s, T_s=T_s, n_f=n_f,
                      m_end=m_end, t_e=t_e, fin_e=fin_e, Le=Le, T_e=T_e, n_e=n_e,
-                     dg=dg, dh=dh, mult=mult, source=source)
+                     dg=dg, dh=dh, mult=mult, source=source, **cv)
         if mult:
             ctx.__dict__.update(tk=tk, mu=mu, Tk=Tk, live=live, TJ=TJ, Jw=Jw, keep=keep,
                                 pk_=pk_, Lr=Lr,
@@ -804,6 +820,26 @@ class RecordEstimator:
                 self._pool = ThreadPoolExecutor(self.caster.threads,
                                                 thread_name_prefix="volcache-deriv")
             return self._pool
+
+    def _light_hits(self, o, d):
+        """The first light object along each grid ray with nothing else in
+        the way (the scene's surfaces ignored, the medium's transmittance
+        kept): t_u, Le_u, n_u, T_u, fin_u as `_emitters`' (`_light_cv`)."""
+        P_N = len(o)
+        t_u = np.full(P_N, np.inf)
+        Le_u, n_u, T_u = np.zeros((P_N, 3)), np.zeros((P_N, 3)), np.zeros((P_N, 3))
+        for _, light in self.lights.hittable:
+            tl, Ll = light.intersect(o, d, t_u)
+            c = np.flatnonzero(tl < t_u)
+            if len(c):
+                t_u[c] = tl[c]
+                Le_u[c] = Ll
+                n_u[c] = light.normal_at(o[c], o[c] + d[c] * tl[c, None])
+        fin_u = np.isfinite(t_u)
+        if fin_u.any():
+            c = np.flatnonzero(fin_u)
+            T_u[c] = self.geom.transmittance(o[c], d[c], t_u[c]) if self.medium else 1.0
+        return t_u, Le_u, n_u, T_u, fin_u
 
     def _emitters(self, o, d, hit, hits, t_s, T_s, n_geo):
         """The first emitter along each grid ray (the single cache's proxy and
@@ -875,7 +911,14 @@ class RecordEstimator:
                 far_e.reshape(P, N), stats=cstats, memo=memo)
             _, g, h = outs[0]
             stats["triangles"] += ntri
+            g_u = h_u = None
+            if getattr(b, "fin_u", None) is not None:
+                g_u, h_u, ntri = self._light_cv(b, P, N)
+                stats["triangles"] += ntri
+                g, h = g - g_u[0], h - h_u[0]
             g, h = proxy.to_world(R, g, h)
+            if g_u is not None:
+                g, h = g + g_u[1], h + h_u[1]
             single.grad[:] = pref[None, :, None] * g + dg
             single.hess[:] = pref[None, :, None, None] * h + dh
         else:                      # the delta lights' closed forms only
@@ -914,6 +957,33 @@ class RecordEstimator:
             multiple.baseline_grad[:] = (bg + bm) * pref[None, :, None]
         stats["clamped"] = cstats.get("clamped", 0)
         return stats
+
+    def _light_cv(self, b, P, N):
+        """The light objects' control variate for the single cache's
+        derivatives (`emitter_cv`): the proxy of the grid rays with nothing
+        in the way of the lights (grid frame), and the area-measure
+        derivatives of the same unoccluded lights on the same rays (world
+        frame: `_baseline_surface`, `area_measure`), as ((g, h) proxy,
+        (g, h) area measure) and the proxy's triangle count. The single
+        cache takes proxy(occluded) - proxy(unoccluded) + area(unoccluded):
+        where nothing occludes a light the two proxies are the same
+        triangles and the area-measure derivatives are left, which the
+        proxy is not at a thousand directions (a light a few grid cells
+        wide loses its edge triangles to the background: its gradient was
+        0.5x a few metres from world_fog's lamp, docs/cache.md §13); where
+        something does, the difference is the proxy's occlusion change
+        (METHOD.md) on the same rays. Mesh emitters stay in the proxy."""
+        sig, w = self.sigma_t, self.grid.weights
+        fin = b.fin_u
+        te = np.where(fin, b.t_u, self.far)
+        (o_u,), ntri = proxy.end_triangles(
+            self.gconst["radial"], te.reshape(P, N),
+            [(b.Le_u.reshape(P, N, 3), b.T_u.reshape(P, N, 3), sig, "T")], (~fin).reshape(P, N))
+        C = np.tile(w, P)[:, None] * b.T_u * b.Le_u
+        g_x = _baseline_surface(C, b.d, te, b.n_u, sig, fin, P)
+        k = np.flatnonzero(fin)
+        h_x = area_sample_hessian(C[k], b.d[k], b.n_u[k], b.t_u[k], sig, MIN_COS, k // N, P)
+        return (o_u[1], g_x), (o_u[2], h_x), ntri
 
     def _multiple_proxy(self, b, c, ts_pos, multiple, cstats, stats, memo):
         """The multiple cache's occlusion-aware ∇ and H (fills `multiple` in

@@ -168,12 +168,9 @@ def edge_scene(sigma):
 EDGE_PTS = np.array([[xx, yy, 0.0] for xx in (-0.6, -0.3, 0.0, 0.3, 0.6) for yy in (0.0, 0.4)])
 
 
-def test_straight_edge_converges_to_exact_derivatives():
-    """METHOD.md's convergence test: σ_t = 1e-3, 2x2 emitter at height 4,
-    occluder edge at height 2, points under the penumbra, 4 rotations.
-    Measured (docs/derivatives.md): worst gradient error 16% / 9% / 4.5% /
-    2.3%, worst H_xx error (relative to max |H_xx|) 16% / 8.8% / 4.2% / 2.3%
-    for 32x64 ... 256x512."""
+def edge_errors(**settings):
+    """Worst gradient error and worst H_xx error (relative to max |H_xx|)
+    under the straight edge for grids 32x64, 64x128, 128x256."""
     sigma = 1e-3
     k = sigma / (4 * np.pi)
     ref = [fd(lambda y: edge_reference(y, sigma), p) for p in EDGE_PTS]
@@ -183,12 +180,20 @@ def test_straight_edge_converges_to_exact_derivatives():
     errs = []
     for grid in ((32, 64), (64, 128), (128, 256)):
         est = RecordEstimator(sc, EstimatorSettings(directions=grid, multiple=False,
-                                                    light_samples=64))
+                                                    light_samples=64, **settings))
         (L, g, h, gb), _, _ = averaged(est, EDGE_PTS, 4, seed=3)
-        eg = rel(g / k, G).max()
-        eh = (np.abs(h[:, 0, 0] / k - H[:, 0, 0]) / np.abs(H[:, 0, 0]).max()).max()
-        errs.append((eg, eh))
-    (g0, h0), (g1, h1), (g2, h2) = errs
+        errs.append((rel(g / k, G).max(),
+                     (np.abs(h[:, 0, 0] / k - H[:, 0, 0]) / np.abs(H[:, 0, 0]).max()).max()))
+    return errs
+
+
+def test_straight_edge_converges_to_exact_derivatives():
+    """METHOD.md's convergence test: σ_t = 1e-3, 2x2 emitter at height 4,
+    occluder edge at height 2, points under the penumbra, 4 rotations.
+    Measured (docs/derivatives.md): worst gradient error 16% / 9% / 4.5% /
+    2.3%, worst H_xx error (relative to max |H_xx|) 16% / 8.8% / 4.2% / 2.3%
+    for 32x64 ... 256x512."""
+    (g0, h0), (g1, h1), (g2, h2) = errs = edge_errors()
     assert g0 > g1 > g2 and h0 > h1 > h2, errs      # converges
     assert g2 < 0.07 and h2 < 0.07, errs             # measured 4.5%, 4.2%
     assert g0 < 0.25 and h0 < 0.25, errs             # measured 16%, 16%
@@ -634,3 +639,50 @@ def test_multiple_derivatives_stay_bounded_at_a_container_wall():
     G, H = fd(exact, x)
     assert abs(g[2] - G[2]) < 0.02 * abs(G[2]), (g, G)
     assert abs(h[2, 2] - H[2, 2]) < 0.1 * abs(H[2, 2]), (h, H)
+
+
+# --------------------------------------------------------------------------- emitter_cv
+
+def sphere_reference(x, c, r):
+    """Solid angle of a sphere (centre c, radius r) from x: 2 pi (1 - cos)."""
+    d2 = ((np.asarray(x) - c) ** 2).sum()
+    return 2 * np.pi * (1 - np.sqrt(1 - r * r / d2))
+
+
+def test_emitter_cv_gives_a_small_lights_derivatives_where_the_proxy_cannot():
+    """A sphere light (r 0.25) 1.2 m away in a thin fog subtends a few of
+    1,024 grid cells: the proxy alone loses its edge triangles to the
+    background and its gradient comes out at about half; with `emitter_cv`
+    the unoccluded light's area-measure derivatives replace it (no occluder,
+    so the two proxies cancel). Measured, worst of three points against
+    differences of the closed form (4 rotations): gradient 54% -> 21%,
+    Hessian 45% -> 36%; what is left is the area quadrature on the four or
+    five grid rays that find the light."""
+    from volcache.core.scene import SphereLight
+    sigma, c, r = 1e-3, np.array([0.0, 0.0, 2.0]), 0.25
+    sc = world(sigma, lights=[SphereLight(c, r, [1, 1, 1])])
+    pts = c + np.array([[1.2, 0, 0], [0, 0.9, -0.8], [-0.7, -0.7, 0.6]])
+    k = sigma / (4 * np.pi)
+    ref = [fd(lambda y: sphere_reference(y, c, r), p) for p in pts]
+    G = np.array([q[0] for q in ref])
+    H = np.array([q[1] for q in ref])
+    errs = {}
+    for cv in (False, True):
+        est = RecordEstimator(sc, EstimatorSettings(directions=1024, multiple=False,
+                                                    emitter_cv=cv))
+        (L, g, h, gb), _, _ = averaged(est, pts, 4, seed=5)
+        errs[cv] = (rel(g / k, G).max(), rel(h / k, H).max())
+    assert errs[True][0] < 0.3 and errs[True][0] < 0.5 * errs[False][0], errs
+    assert errs[True][1] < errs[False][1], errs
+
+
+def test_emitter_cv_still_converges_under_an_occluder_edge():
+    """The penumbra of METHOD.md's straight edge with `emitter_cv`: the
+    occlusion change stays the proxy's, so the derivatives converge as the
+    grid refines; measured 40% / 21% / 11% (gradient) and 30% / 13% / 7%
+    (H_xx) for 32x64 ... 128x256, against the proxy alone's 16% / 9% / 4.5%:
+    the two proxies' errors at the hidden part of the light's outline do not
+    cancel (docs/cache.md §13)."""
+    (g0, h0), (g1, h1), (g2, h2) = errs = edge_errors(emitter_cv=True)
+    assert g0 > g1 > g2 and h0 > h1 > h2, errs
+    assert g2 < 0.15 and h2 < 0.1, errs
