@@ -297,8 +297,8 @@ def _label(row):
         q += f" rmax={row['radius_max']:g}"
     if row.get("light_clip") not in (None, 1.0):
         q += f" clip={row['light_clip']:g}"
-    if row.get("emitter_cv"):
-        q += " cv"
+    if row.get("emitter_cv") and row.get("method", "").startswith("cache2"):
+        q += " cv"      # cache1 has no proxy: the option does nothing there
     if row.get("error_floor") is not None:
         q += f" floor={row['error_floor']:g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
