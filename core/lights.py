@@ -12,14 +12,16 @@ normals n (zero rows at medium points) and uniforms u (N, 2):
   point (inf for distant lights), L (N, 3) the radiance arriving along wi
   (for delta lights the irradiance-like value I / d^2 or E, with pdf 1), and
   pdf (N,) the solid-angle pdf of wi (0 where the sample is invalid).
-Lights rays can hit (area, sphere) have `intersect(o, d, tmax) -> (t, L)`;
+Lights rays can hit (area, sphere, soft point) have `intersect(o, d, tmax)
+-> (t, L)` and `normal_at(o, q)`, their normal at hit points q;
 distant lights (sun with angle > 0, background) have `eval_dir(d) -> L`; all
 non-delta lights have a pdf for MIS given how a ray reached them.
 
-Point, spot, area and sphere lights also carry `LightSet.equiangular` /
-`positions` (the point, or the centre of the area or sphere) for the path
+Point, spot, area, sphere and soft point lights also carry
+`LightSet.equiangular` / `positions` (the point, or the centre) for the path
 tracer's equiangular sampling of scatter distances toward them (Kulla &
-Fajardo 2012); `eq_hittable` lists those rays can also find (area, sphere).
+Fajardo 2012); `eq_hittable` lists those rays can also find (area, sphere,
+soft point).
 
 Light selection (`LightSet`): one light per next-event estimate, chosen with
 probability half proportional to an estimate of its power into the scene's

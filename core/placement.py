@@ -368,9 +368,9 @@ def light_distances(scene, x, within=np.inf):
     """Distance from points x (n, 3) to the nearest surface of a light rays
     pass through (area lights: their polygon, bounded by its rectangle;
     sphere lights and soft point lights: their sphere), inf without such
-    lights. With `within`,
-    points farther than that from every light may get inf instead of their
-    distance (a bounding-sphere test first: march points are millions)."""
+    lights. With `within`, points farther than that from every light may get
+    inf instead of their distance (a bounding-sphere test first: march
+    points are millions)."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
     out = np.full(len(x), np.inf)
     for light in scene.lights:
