@@ -778,9 +778,12 @@ class RecordEstimator:
         t_e, Le, n_e, T_e, fin_e = self._emitters(o, d, hit, hits, t_s, T_s, n_geo)
         cv = {}
         if self.settings.proxy and self.settings.emitter_cv and self.lights.hittable:
-            t_u, Le_u, n_u, T_u, fin_u = self._light_hits(o, d)
+            # the same rays with nothing but the lights in the way (`_light_cv`)
+            t_u, Le_u, n_u = self._light_hits(o, d, np.full(len(o), np.inf))
+            fin_u = np.isfinite(t_u)
             if fin_u.any():
-                cv = dict(t_u=t_u, fin_u=fin_u, Le_u=Le_u, T_u=T_u, n_u=n_u)
+                cv = dict(t_u=t_u, fin_u=fin_u, Le_u=Le_u, n_u=n_u,
+                          T_u=self._transmittance_to(o, d, t_u, fin_u))
         stats["time_proxy"] += time.perf_counter() - ta
         stats["cpu_proxy"] += time.process_time() - ca
         ctx = _Batch(x0=x0, R=R, d=d, hit=hit, t_s=t_s, T_s=T_s, n_f=n_f,
@@ -821,25 +824,27 @@ class RecordEstimator:
                                                 thread_name_prefix="volcache-deriv")
             return self._pool
 
-    def _light_hits(self, o, d):
-        """The first light object along each grid ray with nothing else in
-        the way (the scene's surfaces ignored, the medium's transmittance
-        kept): t_u, Le_u, n_u, T_u, fin_u as `_emitters`' (`_light_cv`)."""
-        P_N = len(o)
-        t_u = np.full(P_N, np.inf)
-        Le_u, n_u, T_u = np.zeros((P_N, 3)), np.zeros((P_N, 3)), np.zeros((P_N, 3))
+    def _light_hits(self, o, d, tmax):
+        """The first light object along each grid ray before tmax: distance
+        (inf: none), radiance Le and the light's normal there."""
+        t = np.full(len(o), np.inf)
+        Le, n = np.zeros((len(o), 3)), np.zeros((len(o), 3))
         for _, light in self.lights.hittable:
-            tl, Ll = light.intersect(o, d, t_u)
-            c = np.flatnonzero(tl < t_u)
+            tl, Ll = light.intersect(o, d, np.minimum(tmax, t))
+            c = np.flatnonzero(tl < t)
             if len(c):
-                t_u[c] = tl[c]
-                Le_u[c] = Ll
-                n_u[c] = light.normal_at(o[c], o[c] + d[c] * tl[c, None])
-        fin_u = np.isfinite(t_u)
-        if fin_u.any():
-            c = np.flatnonzero(fin_u)
-            T_u[c] = self.geom.transmittance(o[c], d[c], t_u[c]) if self.medium else 1.0
-        return t_u, Le_u, n_u, T_u, fin_u
+                t[c] = tl[c]
+                Le[c] = Ll
+                n[c] = light.normal_at(o[c], o[c] + d[c] * tl[c, None])
+        return t, Le, n
+
+    def _transmittance_to(self, o, d, t, fin):
+        """T(0, t) along the rays where fin (zeros elsewhere)."""
+        T = np.zeros((len(o), 3))
+        if fin.any():
+            c = np.flatnonzero(fin)
+            T[c] = self.geom.transmittance(o[c], d[c], t[c]) if self.medium else 1.0
+        return T
 
     def _emitters(self, o, d, hit, hits, t_s, T_s, n_geo):
         """The first emitter along each grid ray (the single cache's proxy and
@@ -847,17 +852,7 @@ class RecordEstimator:
         none, or a distant light / the World), radiance Le, emitter normal
         n_e, transmittance T_e."""
         P_N = len(o)
-        t_e = np.full(P_N, np.inf)
-        Le = np.zeros((P_N, 3))
-        n_e = np.zeros((P_N, 3))
-        for _, light in self.lights.hittable:
-            tl, Ll = light.intersect(o, d, t_s)
-            closer = tl < t_e
-            if closer.any():
-                c = np.nonzero(closer)[0]
-                t_e[c] = tl[c]
-                Le[c] = Ll
-                n_e[c] = light.normal_at(o[c], o[c] + d[c] * tl[c, None])
+        t_e, Le, n_e = self._light_hits(o, d, t_s)
         if self.tri_emissive is not None and hit.any():
             em = np.zeros(P_N, bool)
             em[hit] = self.tri_emissive[hits.tri[hit]]
@@ -874,10 +869,7 @@ class RecordEstimator:
             for light in distant:
                 Le[c] += light.eval_dir(d[c])
         fin_e = np.isfinite(t_e)
-        T_e = np.zeros((P_N, 3))
-        if fin_e.any():
-            c = np.nonzero(fin_e)[0]
-            T_e[c] = self.geom.transmittance(o[c], d[c], t_e[c]) if self.medium else 1.0
+        T_e = self._transmittance_to(o, d, t_e, fin_e)
         if esc.any() and distant:
             np.copyto(T_e, T_s, where=esc[:, None])          # to infinity
         return t_e, Le, n_e, T_e, fin_e
