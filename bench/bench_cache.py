@@ -298,7 +298,9 @@ def _label(row):
     if row.get("light_clip") not in (None, 1.0):
         q += f" clip={row['light_clip']:g}"
     if row.get("emitter_cv") and row.get("method", "").startswith("cache2"):
-        q += " cv"      # cache1 has no proxy: the option does nothing there
+        q += " cv"      # the earlier control variate (JSONs before the outline fill)
+    if row.get("outline_fill") and row.get("method", "").startswith("cache2"):
+        q += " fill"    # cache1 has no proxy: the option does nothing there
     if row.get("error_floor") is not None:
         q += f" floor={row['error_floor']:g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
@@ -478,9 +480,10 @@ def main(argv=None):
     ap.add_argument("--light-clip", type=float, default=None,
                     help="single cache: a region reaches at most this fraction of its "
                          "distance to a light (RenderSettings.light_clip; default 1)")
-    ap.add_argument("--emitter-cv", action="store_true",
-                    help="cache2: light objects' derivatives by the control variate "
-                         "(RenderSettings.emitter_cv, docs/cache.md §13; default off)")
+    ap.add_argument("--outline-fill", action="store_true",
+                    help="cache2: the emitters' share the proxy drops at their outlines, "
+                         "in area measure (RenderSettings.outline_fill, docs/cache.md §13; "
+                         "default off)")
     ap.add_argument("--radius-max", type=float, default=None,
                     help="both caches' largest record radius, in metres (RenderSettings."
                          "radius_max; default: a tenth of the scene's diagonal)")
@@ -618,8 +621,8 @@ def main(argv=None):
                 extra["error_floor"] = args.error_floor
             if args.light_clip is not None:
                 extra["light_clip"] = args.light_clip
-            if args.emitter_cv:
-                extra["emitter_cv"] = True
+            if args.outline_fill:
+                extra["outline_fill"] = True
             s = settings_cls(method=method, spp=args.spp, seed=args.seed, threads=args.threads,
                              resolution_scale=scale, directions=args.directions,
                              eps_single=es, eps_multiple=em, **extra)
@@ -650,7 +653,7 @@ def main(argv=None):
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
                        near_light=st.get("near_light"), radius_max=args.radius_max,
                        error_floor=args.error_floor, light_clip=s.light_clip,
-                       emitter_cv=s.emitter_cv,
+                       outline_fill=s.outline_fill,
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
                        placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],

@@ -64,10 +64,11 @@ Derivatives (biased, consistent; `proxy.py`):
   ε 0.5 / 1.5, 0.25 / 0.75 and 0.1 / 0.3 the multiple cache went from
   162 / 134 / 213 records to 33 / 44 / 76, its RMSE from 2.75 / 3.38 /
   2.18e-3 to 3.29 / 3.69 / 2.35e-3 (docs/cache.md §7.7).
-- light objects with `emitter_cv` (an option, off): the unoccluded light's
-  area-measure derivatives on the grid rays that find it, plus the proxy's
-  change by occlusion (`_light_cv`); the proxy alone loses a small light's
-  outline (docs/cache.md §13).
+- emitters with `outline_fill` (an option, off): the share of each
+  emitter that the proxy's triangles across its visible outline drop (they
+  take the background behind it), given back in area measure
+  (`_outline_fill`); the proxy alone loses much of a light a few grid cells
+  wide, and its gradient with it (docs/cache.md §13).
 - delta lights: closed-form value, gradient and Hessian of the unoccluded
   σ_s/(4π) I(ω) T/d² (spot falloff included), times the shadow ray's
   visibility; their occlusion is not differentiated (docs/derivatives.md
@@ -159,11 +160,10 @@ class EstimatorSettings:
       and the medium's cells) and keeps the Jarosz 2008 baseline and the
       delta lights' closed forms: what cache1 uses, so that the baseline
       does not pay for cache2's Hessians in a timed comparison;
-    emitter_cv: the single cache's derivatives from light objects (area,
-      sphere, soft point) as the unoccluded light's area-measure gradient
-      and Hessian plus the proxy's change by occlusion (the proxy of the
-      grid rays against the proxy of the same rays with nothing in the way,
-      `_light_cv`); off (the default): the proxy alone, as the paper;
+    outline_fill: the single cache's derivatives get back, in area measure,
+      the emitters' share that the proxy's triangles across their visible
+      outlines drop (`_outline_fill`); off (the default): the proxy alone,
+      as the paper;
     multiple: False skips the multiple-scattering cache (left at zero);
     batch: march points per batch (memory bound)."""
 
@@ -177,7 +177,7 @@ class EstimatorSettings:
     medium_mode: str = "volume-cv"
     derivatives: bool = True
     proxy: bool = True
-    emitter_cv: bool = False
+    outline_fill: bool = False
     multiple: bool = True
     batch: int = 1 << 19
     threads: int = 0
@@ -270,7 +270,7 @@ class _Batch:
     """A batch's grid rays, end points and march values (the derivatives' inputs)."""
 
     PER_RAY = ("d", "hit", "t_s", "T_s", "n_f", "m_end", "t_e", "fin_e", "Le", "T_e", "n_e",
-               "Lr", "t_u", "fin_u", "Le_u", "T_u", "n_u")   # (P N, ...), grouped by point
+               "Lr")   # (P N, ...), grouped by point
     PER_POINT = ("x0", "R", "dg", "dh", "tk", "mu", "Tk", "live", "TJ", "Jw", "keep", "pk_")
 
     def __init__(self, **kw):
@@ -776,19 +776,11 @@ class RecordEstimator:
         # ---- derivatives (their inputs, kept for `_derivatives`)
         ta, ca = time.perf_counter(), time.process_time()
         t_e, Le, n_e, T_e, fin_e = self._emitters(o, d, hit, hits, t_s, T_s, n_geo)
-        cv = {}
-        if self.settings.proxy and self.settings.emitter_cv and self.lights.hittable:
-            # the same rays with nothing but the lights in the way (`_light_cv`)
-            t_u, Le_u, n_u = self._light_hits(o, d, np.full(len(o), np.inf))
-            fin_u = np.isfinite(t_u)
-            if fin_u.any():
-                cv = dict(t_u=t_u, fin_u=fin_u, Le_u=Le_u, n_u=n_u,
-                          T_u=self._transmittance_to(o, d, t_u, fin_u))
         stats["time_proxy"] += time.perf_counter() - ta
         stats["cpu_proxy"] += time.process_time() - ca
         ctx = _Batch(x0=x0, R=R, d=d, hit=hit, t_s=t_s, T_s=T_s, n_f=n_f,
                      m_end=m_end, t_e=t_e, fin_e=fin_e, Le=Le, T_e=T_e, n_e=n_e,
-                     dg=dg, dh=dh, mult=mult, source=source, **cv)
+                     dg=dg, dh=dh, mult=mult, source=source)
         if mult:
             ctx.__dict__.update(tk=tk, mu=mu, Tk=Tk, live=live, TJ=TJ, Jw=Jw, keep=keep,
                                 pk_=pk_, Lr=Lr,
@@ -903,14 +895,10 @@ class RecordEstimator:
                 far_e.reshape(P, N), stats=cstats, memo=memo)
             _, g, h = outs[0]
             stats["triangles"] += ntri
-            g_u = h_u = None
-            if getattr(b, "fin_u", None) is not None:
-                g_u, h_u, ntri = self._light_cv(b, P, N)
-                stats["triangles"] += ntri
-                g, h = g - g_u[0], h - h_u[0]
             g, h = proxy.to_world(R, g, h)
-            if g_u is not None:
-                g, h = g + g_u[1], h + h_u[1]
+            if s.outline_fill and fin_e.any():
+                g_f, h_f = self._outline_fill(b, te_pos, P, N)
+                g, h = g + g_f, h + h_f
             single.grad[:] = pref[None, :, None] * g + dg
             single.hess[:] = pref[None, :, None, None] * h + dh
         else:                      # the delta lights' closed forms only
@@ -950,32 +938,37 @@ class RecordEstimator:
         stats["clamped"] = cstats.get("clamped", 0)
         return stats
 
-    def _light_cv(self, b, P, N):
-        """The light objects' control variate for the single cache's
-        derivatives (`emitter_cv`): the proxy of the grid rays with nothing
-        in the way of the lights (grid frame), and the area-measure
-        derivatives of the same unoccluded lights on the same rays (world
-        frame: `_baseline_surface`, `area_measure`), as ((g, h) proxy,
-        (g, h) area measure) and the proxy's triangle count. The single
-        cache takes proxy(occluded) - proxy(unoccluded) + area(unoccluded):
-        where nothing occludes a light the two proxies are the same
-        triangles and the area-measure derivatives are left, which the
-        proxy is not at a thousand directions (a light a few grid cells
-        wide loses its edge triangles to the background: its gradient was
-        0.5x a few metres from world_fog's lamp, docs/cache.md §13); where
-        something does, the difference is the proxy's occlusion change
-        (METHOD.md) on the same rays. Mesh emitters stay in the proxy."""
-        sig, w = self.sigma_t, self.grid.weights
-        fin = b.fin_u
-        te = np.where(fin, b.t_u, self.far)
-        (o_u,), ntri = proxy.end_triangles(
-            self.gconst["radial"], te.reshape(P, N),
-            [(b.Le_u.reshape(P, N, 3), b.T_u.reshape(P, N, 3), sig, "T")], (~fin).reshape(P, N))
-        C = np.tile(w, P)[:, None] * b.T_u * b.Le_u
-        g_x = _baseline_surface(C, b.d, te, b.n_u, sig, fin, P)
-        k = np.flatnonzero(fin)
-        h_x = area_sample_hessian(C[k], b.d[k], b.n_u[k], b.t_u[k], sig, MIN_COS, k // N, P)
-        return (o_u[1], g_x), (o_u[2], h_x), ntri
+    def _outline_fill(self, b, te_pos, P, N):
+        """The emitters' share the proxy drops (`outline_fill`), as (grad,
+        hess) of the single cache before σ_s/4π, world frame. A triangle
+        takes the vertex farthest from x0 (the paper's rule), so one across
+        an emitter's visible outline takes the background behind it and
+        drops the emitter in it: a light a few grid cells wide loses much of
+        itself, and its gradient with it (world_fog's lamp: 0.47x a metre
+        away at 1,024 directions, docs/cache.md §13). Each emitter vertex of
+        such a triangle gets Ω_Δ/3 of it back, in area measure (the vertex
+        fixed on the emitter: `_baseline_surface`'s gradient and
+        `area_sample_hessian`). Where an occluder hides part of a light its
+        rays end on the occluder, whose triangles take the light (farther),
+        so nothing is added there: the occlusion change stays the proxy's."""
+        sig = self.sigma_t
+        tri, om = self.gconst["tri"], self.gconst["omega"]
+        E = b.fin_e.reshape(P, N)
+        far_v = proxy.farthest_vertex(te_pos.reshape(P, N), self.gconst["radial"].tri_cols)   # (P, M)
+        on = E[:, tri[:, 0]] | E[:, tri[:, 1]] | E[:, tri[:, 2]]
+        drop = on & ~np.take_along_axis(E, far_v, axis=1)
+        share = np.zeros(P * N)
+        p, m = np.nonzero(drop)
+        for v in range(3):
+            share += np.bincount(p * N + tri[m, v], weights=om[m] / 3.0, minlength=P * N)
+        share *= b.fin_e
+        k = np.flatnonzero(share)
+        if not len(k):
+            return np.zeros((P, 3, 3)), np.zeros((P, 3, 3, 3))
+        C = share[:, None] * b.T_e * b.Le
+        g = _baseline_surface(C, b.d, te_pos, b.n_e, sig, share > 0, P)
+        h = area_sample_hessian(C[k], b.d[k], b.n_e[k], b.t_e[k], sig, MIN_COS, k // N, P)
+        return g, h
 
     def _multiple_proxy(self, b, c, ts_pos, multiple, cstats, stats, memo):
         """The multiple cache's occlusion-aware ∇ and H (fills `multiple` in

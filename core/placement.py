@@ -212,7 +212,7 @@ class CacheParams:
     diag: float = 1.0
     near_light: float = 0.0   # single cache: no records this close to a light (`near_lights`)
     light_clip: float = 1.0   # single cache: regions reach at most this fraction of the distance to a light
-    emitter_cv: bool = False  # second order: the estimator's `emitter_cv` (docs/cache.md §13)
+    outline_fill: bool = False  # second order: the estimator's `outline_fill` (docs/cache.md §13)
 
     def ladder(self):
         """Cell sizes of the thinning grid: r_max, r_max/2, ... down to r_min,
@@ -295,7 +295,7 @@ def resolve_params(scene, settings, width, height):
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
                        threads=int(settings.threads), diag=diag, near_light=near,
                        light_clip=float(getattr(settings, "light_clip", 1.0)),
-                       emitter_cv=bool(getattr(settings, "emitter_cv", False)))
+                       outline_fill=bool(getattr(settings, "outline_fill", False)))
 
 
 # --------------------------------------------------------------------------- regions
@@ -675,7 +675,7 @@ class Placer:
             # by it: the occlusion-aware proxy would be work it never uses
             common = dict(directions=params.directions, steps=params.steps,
                           light_samples=params.light_samples, threads=params.threads,
-                          proxy=params.metric != "first-order", emitter_cv=params.emitter_cv)
+                          proxy=params.metric != "first-order", outline_fill=params.outline_fill)
             full = RecordEstimator(scene, EstimatorSettings(**common), caster=caster, geom=geom)
             single = RecordEstimator(scene, EstimatorSettings(multiple=False, **common),
                                      caster=caster, geom=geom)

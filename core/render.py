@@ -92,7 +92,7 @@ class RenderSettings:
     direct_samples: int = 4            # "direct": light samples per camera ray and light
     near_light: float | None = 0.0     # single cache: NEE, not records, this close to a light (m); 0: off, None: 1% of the scene diagonal
     light_clip: float = 1.0            # single cache: a region reaches at most this fraction of its distance to a light
-    emitter_cv: bool = False           # cache2: light objects' derivatives by the control variate (docs/cache.md §13)
+    outline_fill: bool = False         # cache2: the emitters' share the proxy drops at their outlines (docs/cache.md §13)
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):

@@ -153,6 +153,10 @@ def test_settings_map_to_the_core(registered):
     s = to_render_settings(p)
     assert (s.light_clip, s.error_floor) == (0.5, pytest.approx(0.34))
     p.light_clip, p.error_floor = d.light_clip, d.error_floor
+    assert to_render_settings(p).outline_fill is d.outline_fill is False
+    p.outline_fill = True
+    assert to_render_settings(p).outline_fill is True
+    p.outline_fill = False
     p.method = next(i for i, c in CORE_METHOD.items() if c == "pt")
     for ident, core in CORE_METHOD.items():
         if core not in METHODS:

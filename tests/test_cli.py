@@ -231,9 +231,12 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
                    "cache1", "--near-light", "0.25", "--quiet"])
     assert rc == 0 and calls[-1].near_light == 0.25
     assert calls[-1].light_clip == 1.0 and calls[-1].error_floor == 0.05
+    assert not calls[-1].outline_fill
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
-                   "cache2-aniso", "--light-clip", "0.5", "--error-floor", "0.34", "--quiet"])
+                   "cache2-aniso", "--light-clip", "0.5", "--error-floor", "0.34",
+                   "--outline-fill", "--quiet"])
     assert rc == 0 and calls[-1].light_clip == 0.5 and calls[-1].error_floor == 0.34
+    assert calls[-1].outline_fill
     assert set(st["time_s"]) == {"load", "render", "write", "total"}
     assert cap.err.count("material 'glass'") == 1 and "light 'x' was ignored" in cap.err
     assert "at 3 spp" in cap.out and str(out) in cap.out

@@ -641,7 +641,7 @@ def test_multiple_derivatives_stay_bounded_at_a_container_wall():
     assert abs(h[2, 2] - H[2, 2]) < 0.1 * abs(H[2, 2]), (h, H)
 
 
-# --------------------------------------------------------------------------- emitter_cv
+# --------------------------------------------------------------------------- outline_fill
 
 def sphere_reference(x, c, r):
     """Solid angle of a sphere (centre c, radius r) from x: 2 pi (1 - cos)."""
@@ -649,40 +649,74 @@ def sphere_reference(x, c, r):
     return 2 * np.pi * (1 - np.sqrt(1 - r * r / d2))
 
 
-def test_emitter_cv_gives_a_small_lights_derivatives_where_the_proxy_cannot():
+def small_light_errors(sc, pts, ref, rot=4, seed=5):
+    """Worst relative gradient and Hessian errors of the single cache at
+    1,024 directions against `ref` (a function of x: the closed form / k),
+    without and with `outline_fill`."""
+    sigma = sc.medium.sigma_t[0]
+    k = sigma / (4 * np.pi)
+    fds = [fd(ref, p) for p in pts]
+    G, H = np.array([q[0] for q in fds]), np.array([q[1] for q in fds])
+    errs = {}
+    for fill in (False, True):
+        est = RecordEstimator(sc, EstimatorSettings(directions=1024, multiple=False,
+                                                    outline_fill=fill))
+        (L, g, h, gb), _, _ = averaged(est, pts, rot, seed=seed)
+        errs[fill] = (rel(g / k, G).max(), rel(h / k, H).max())
+    return errs
+
+
+def test_outline_fill_gives_a_small_lights_derivatives_where_the_proxy_cannot():
     """A sphere light (r 0.25) 1.2 m away in a thin fog subtends a few of
-    1,024 grid cells: the proxy alone loses its edge triangles to the
-    background and its gradient comes out at about half; with `emitter_cv`
-    the unoccluded light's area-measure derivatives replace it (no occluder,
-    so the two proxies cancel). Measured, worst of three points against
-    differences of the closed form (4 rotations): gradient 54% -> 21%,
-    Hessian 45% -> 36%; what is left is the area quadrature on the four or
-    five grid rays that find the light."""
+    1,024 grid cells: the proxy's triangles across its outline take the
+    background and its gradient comes out at about half; `outline_fill`
+    gives those triangles' light back in area measure. Measured, worst of
+    three points against differences of the closed form (4 rotations):
+    gradient 54% -> 20%, Hessian 45% -> 37%."""
     from volcache.core.scene import SphereLight
     sigma, c, r = 1e-3, np.array([0.0, 0.0, 2.0]), 0.25
     sc = world(sigma, lights=[SphereLight(c, r, [1, 1, 1])])
     pts = c + np.array([[1.2, 0, 0], [0, 0.9, -0.8], [-0.7, -0.7, 0.6]])
-    k = sigma / (4 * np.pi)
-    ref = [fd(lambda y: sphere_reference(y, c, r), p) for p in pts]
-    G = np.array([q[0] for q in ref])
-    H = np.array([q[1] for q in ref])
-    errs = {}
-    for cv in (False, True):
-        est = RecordEstimator(sc, EstimatorSettings(directions=1024, multiple=False,
-                                                    emitter_cv=cv))
-        (L, g, h, gb), _, _ = averaged(est, pts, 4, seed=5)
-        errs[cv] = (rel(g / k, G).max(), rel(h / k, H).max())
+    errs = small_light_errors(sc, pts, lambda y: sphere_reference(y, c, r))
     assert errs[True][0] < 0.3 and errs[True][0] < 0.5 * errs[False][0], errs
     assert errs[True][1] < errs[False][1], errs
 
 
-def test_emitter_cv_still_converges_under_an_occluder_edge():
-    """The penumbra of METHOD.md's straight edge with `emitter_cv`: the
-    occlusion change stays the proxy's, so the derivatives converge as the
-    grid refines; measured 40% / 21% / 11% (gradient) and 30% / 13% / 7%
-    (H_xx) for 32x64 ... 128x256, against the proxy alone's 16% / 9% / 4.5%:
-    the two proxies' errors at the hidden part of the light's outline do not
-    cancel (docs/cache.md §13)."""
-    (g0, h0), (g1, h1), (g2, h2) = errs = edge_errors(emitter_cv=True)
+@pytest.mark.parametrize("kind", ["area light", "emissive mesh"])
+def test_outline_fill_also_gives_a_small_emitters_derivatives(kind):
+    """A 0.4 m square emitter 1.5 m above the points (a few grid cells), as
+    a light object and as an emissive mesh quad: the fill applies to both.
+    Measured (worst of three points, 4 rotations): gradient 84% -> 12%,
+    Hessian 84% -> 13%, the same for both."""
+    sigma, z, a = 1e-3, 1.5, 0.2
+    if kind == "area light":
+        sc = world(sigma, lights=[AreaLight(position=[0, 0, z], u_axis=[2 * a, 0, 0],
+                                            v_axis=[0, 2 * a, 0], normal=[0, 0, -1],
+                                            radiance=[1, 1, 1])])
+    else:
+        sc = world(sigma, quad([0, 0, z], [0, a, 0], [a, 0, 0]))   # wound to face down
+        sc = Scene(camera=sc.camera, width=8, height=8, surface_vertices=sc.surface_vertices,
+                   surface_material=np.zeros(2, np.int32), material_albedo=[[0, 0, 0]],
+                   material_emission=[[1, 1, 1]], medium=sc.medium, lights=[],
+                   bounces=Bounces())
+    pts = np.array([[0.3, 0.1, 0.0], [-0.5, 0.4, 0.2], [0.1, -0.7, -0.3]])
+    errs = small_light_errors(sc, pts, lambda y: reach_integral(y, rect3((-a, a, -a, a), z),
+                                                                sigma))
+    assert errs[True][0] < 0.5 * errs[False][0], errs
+    assert errs[True][1] < 0.5 * errs[False][1], errs
+
+
+def test_outline_fill_converges_under_an_occluder_edge_as_the_proxy_does():
+    """The penumbra of METHOD.md's straight edge with `outline_fill`: where
+    the occluder hides the light its rays end on the occluder, whose
+    triangles take the light, so nothing is filled in there and the
+    occlusion change stays the proxy's. Measured 20% / 10.5% / 5.4%
+    (gradient) and 21% / 9.4% / 5.1% (H_xx) for 32x64 ... 128x256, against
+    the proxy alone's 16% / 9% / 4.5%; the earlier control variate
+    (proxy(occluded) - proxy(unoccluded) + the unoccluded light in area
+    measure, docs/cache.md §13) added the hidden part of the light's outline
+    and gave 40% / 21% / 11%."""
+    (g0, h0), (g1, h1), (g2, h2) = errs = edge_errors(outline_fill=True)
     assert g0 > g1 > g2 and h0 > h1 > h2, errs
-    assert g2 < 0.15 and h2 < 0.1, errs
+    assert g2 < 0.07 and h2 < 0.07, errs
+    assert g0 < 0.25 and h0 < 0.25, errs

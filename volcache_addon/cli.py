@@ -174,6 +174,12 @@ def build_parser():
                         "0.5 with --near-light 0.24 and --error-floor 0.34 gave statues.blend "
                         "0.37x Cycles' error at equal time; around small lamps it places many "
                         "more records, docs/cache.md §12)")
+    c.add_argument("--outline-fill", action="store_true",
+                   help="cache2 methods: give the single cache's derivatives back the share of "
+                        "each lamp or emissive mesh that the proxy drops at its outline (off: "
+                        "the paper's proxy alone, which sees about half the gradient a metre "
+                        "from a lamp a few grid cells wide; on, statues.blend's fog came "
+                        "within 1%% of Cycles' brightness instead of 5%%; docs/cache.md §13)")
     c.add_argument("--error-floor", type=_number(float, 0, what="a number >= 0"),
                    default=d.error_floor, metavar="F",
                    help="the error metric's luminance floor, a fraction of the mean luminance "
@@ -479,6 +485,7 @@ def cmd_render(args):
                         single_scattering=args.single_scattering,
                         direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
                         near_light=args.near_light, light_clip=args.light_clip,
+                        outline_fill=args.outline_fill,
                         error_floor=args.error_floor,
                         radius_min=args.radius_min, radius_max=args.radius_max,
                         load_records=args.load_records)

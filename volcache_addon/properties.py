@@ -146,6 +146,13 @@ def _annotations():
                         "lamps; with Sample Lamps Up Close and an Error Floor of 0.34 it "
                         "gave the statues sample its lowest error for the time (docs/cache.md "
                         "section 12)"),
+        "outline_fill": BoolProperty(
+            name="Fill Lamp Outlines", default=False,
+            description="Cache methods with occlusion-aware gradients: give the single "
+                        "cache's gradients back the part of each lamp or emissive mesh that "
+                        "the occlusion proxy drops along its outline. Lamps a few grid cells "
+                        "wide then light the fog around them as bright as they should "
+                        "(docs/cache.md section 13)"),
         "error_floor": FloatProperty(
             name="Error Floor", default=0.05, min=0.0, max=100.0, soft_max=1.0,
             description="Records darker than this fraction of their cache's mean are sized "
@@ -247,6 +254,7 @@ CACHE_FIELDS = {
     "radius_min": "radius_min",
     "radius_max": "radius_max",
     "light_clip": "light_clip",
+    "outline_fill": "outline_fill",
     "error_floor": "error_floor",
 }
 

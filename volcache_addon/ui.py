@@ -130,6 +130,9 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         row.active = props.single_scattering == "CACHE" and props.near_light_direct
         row.prop(props, "near_light")
         sub.prop(props, "light_clip")
+        row = sub.row()
+        row.active = props.single_scattering == "CACHE" and props.method != "CACHE1"
+        row.prop(props, "outline_fill")
         col.prop(props, "cache_bounces")
         col.prop(props, "surface_paths")
         col = layout.column(align=True)

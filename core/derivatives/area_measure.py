@@ -10,8 +10,9 @@ at x is C f(x) / f(x0), with
 and C = ω T(r) Le its value at x0. Summed over the samples of an unoccluded
 emitter this is exact for every x near x0 (the emitter's surface, not the
 directions, is fixed; a sphere's moving horizon adds nothing to first order,
-its integrand being 0 there), which the triangulated proxy is not at a few
-thousand directions (docs/cache.md §13). `estimator._baseline_surface` is
+its integrand being 0 there). The estimator's `outline_fill` uses it for the
+share of an emitter that the triangulated proxy drops at its outline
+(docs/cache.md §13). `estimator._baseline_surface` is
 the gradient, ∇f / f = σ u + 3 u / r + n / (r cosθ); this is the Hessian.
 
 With v = y − x, a = −n·v = r cosθ and φ(r) = T r⁻³ (f = a φ), k = σ + 3/r:

@@ -899,6 +899,7 @@ class _Session:
             "tail_camera_rays": getattr(self, "tail_rays", 0),
             "near_light": params.near_light,
             "light_clip": params.light_clip,
+            "outline_fill": params.outline_fill,
             "near_light_points": getattr(self, "near_light_points", 0),
             "near_light_rays": getattr(self, "near_light_rays", 0),
         }
