@@ -347,6 +347,28 @@ def test_peak_cap_can_be_turned_off():
     assert not np.array_equal(g_on[:n], g_off[:n])
 
 
+def test_outline_fill_reaches_the_single_caches_derivatives():
+    """RenderSettings.outline_fill reaches placement and the stats; it
+    changes the single records' gradients, not their values: the first
+    round's representatives are the same points either way (placement picks
+    them without random numbers), estimated with the same light samples."""
+    from volcache.core.placement import resolve_params
+    sc = lamp_box()
+    assert not resolve_params(sc, fast(), 8, 8).outline_fill
+    assert resolve_params(sc, fast(outline_fill=True), 8, 8).outline_fill
+    off, on = (render(sc, fast(outline_fill=f)) for f in (False, True))
+    assert (off.stats["outline_fill"], on.stats["outline_fill"]) == (False, True)
+    a, b = off.records["single"], on.records["single"]
+    m = min(len(a), len(b))
+    same = np.all(a.position[:m] == b.position[:m], axis=1)
+    n = m if same.all() else int(np.argmin(same))
+    assert n > 4, n          # the first round's records sit at the same points
+    np.testing.assert_array_equal(a.L[:n], b.L[:n])
+    assert not np.allclose(a.grad[:n], b.grad[:n])
+    # the multiple cache has no emitters in its proxy's sense: untouched
+    np.testing.assert_array_equal(off.records["multiple"].grad[:4], on.records["multiple"].grad[:4])
+
+
 def test_cancel_stops_placement():
     sc = lamp_box()
     calls = []
