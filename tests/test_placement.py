@@ -366,27 +366,35 @@ def test_light_clip_keeps_the_glow_under_a_lamp_as_bright_as_its_light():
     records just outside the near-light shell, clipped at their full
     distance to the lamp, extrapolate it too dark (0.75 of what the lamp's
     own light samples give, on these points); regions held to half that
-    distance (light_clip 0.5) come within a few percent of it (0.96)."""
+    distance (light_clip 0.5) come within a few percent of it (0.96), with
+    8x the records. The outline fill (docs/cache.md §13) does as well
+    (0.96) with the regions unclipped and about the records of neither:
+    the proxy's gradients there were too flat, and the regions too large."""
     from volcache.core.nee import single_scattering
     sc = lamp_box(occluder=False)
     rng = np.random.default_rng(7)
     # the fog under the lamp (its square [-0.3, 0.3]^2 at z = 1.9, facing down)
     x = np.c_[rng.uniform(-0.35, 0.35, (4000, 2)), rng.uniform(1.3, 1.84, 4000)]
-    looked = {}
-    for clip in (1.0, 0.5):
-        pl = placer_for(sc, near_light=0.05, light_clip=clip)
+    looked, count = {}, {}
+    for name, clip, fill in (("unclipped", 1.0, False), ("clip", 0.5, False),
+                             ("fill", 1.0, True)):
+        pl = placer_for(sc, near_light=0.05, light_clip=clip, outline_fill=fill)
         pl.cover(x)
         d = light_distances(sc, pl.rec["single"].position)
         assert (pl.rec["single"].radii[:, 2] <= np.maximum(clip * d, pl.params.r_min
                                                            / LIGHT_CLIP_FLOOR) * (1 + 1e-9)).all()
-        looked[clip] = pl.cache("single").lookup(x)[0] @ LUMA
+        looked[name] = pl.cache("single").lookup(x)[0] @ LUMA
+        count[name] = len(pl.rec["single"])
     outside = ~near_lights(sc, x, 0.05)
     truth, _ = single_scattering(pl.est_single.lights, pl.est_single.caster, pl.geom,
                                  x[outside], np.random.default_rng(1), 512)
     truth = truth @ LUMA
     ratio = {k: float(v[outside].sum() / truth.sum()) for k, v in looked.items()}
-    assert ratio[1.0] < 0.97                  # the bias this guards against is there
-    assert abs(ratio[0.5] - 1.0) < 0.5 * abs(ratio[1.0] - 1.0) and ratio[0.5] > 0.93
+    bias = abs(ratio["unclipped"] - 1.0)
+    assert ratio["unclipped"] < 0.97          # the bias this guards against is there
+    for k in ("clip", "fill"):
+        assert abs(ratio[k] - 1.0) < 0.5 * bias and ratio[k] > 0.93, (k, ratio)
+    assert count["fill"] < 0.3 * count["clip"], count
 
 
 def test_cache1_skips_the_proxy_and_places_the_same_records():
