@@ -331,7 +331,7 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
     if memo is not None and "node" in memo:
         vr, node = memo["vr"], memo["node"]
     else:
-        vr = farthest_vertex(r, rg.tri_cols)                                # (P, M)
+        vr = farthest_vertex(r, rg.tri_cols)                          # (P, M)
         node = (pi * N + vr).reshape(-1)                              # far vertex, flat
         if memo is not None:
             memo.update(vr=vr, node=node)

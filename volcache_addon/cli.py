@@ -179,7 +179,9 @@ def build_parser():
                         "each lamp or emissive mesh that the proxy drops at its outline (off: "
                         "the paper's proxy alone, which sees about half the gradient a metre "
                         "from a lamp a few grid cells wide; on, statues.blend's fog came "
-                        "within 1%% of Cycles' brightness instead of 5%%; docs/cache.md §13)")
+                        "within 1%% of Cycles' brightness instead of 5%%; with --near-light 0.24 it "
+                        "reached statues' and fog_box's error with the fewest records measured, "
+                        "but left the fog around small lamps 1-2.5%% dark; docs/cache.md §13)")
     c.add_argument("--error-floor", type=_number(float, 0, what="a number >= 0"),
                    default=d.error_floor, metavar="F",
                    help="the error metric's luminance floor, a fraction of the mean luminance "
