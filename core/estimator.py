@@ -889,15 +889,18 @@ class RecordEstimator:
         # no emitter on the grid rays (distant lights only): the emitters'
         # vertex set is the surfaces' (the same far vertices)
         memo = {} if mult and not fin_e.any() else None
+        fill = s.outline_fill and fin_e.any()
+        # the outline fill reads the single proxy's farthest vertices
+        memo_s = memo if memo is not None else ({} if fill else None)
         if s.proxy:
             outs, ntri = proxy.end_triangles(
                 rg, te_pos.reshape(P, N), [(Le.reshape(P, N, 3), T_e.reshape(P, N, 3), sig, "T")],
-                far_e.reshape(P, N), stats=cstats, memo=memo)
+                far_e.reshape(P, N), stats=cstats, memo=memo_s)
             _, g, h = outs[0]
             stats["triangles"] += ntri
             g, h = proxy.to_world(R, g, h)
-            if s.outline_fill and fin_e.any():
-                g_f, h_f = self._outline_fill(b, te_pos, P, N)
+            if fill:
+                g_f, h_f = self._outline_fill(b, te_pos, memo_s["vr"], P, N)
                 g, h = g + g_f, h + h_f
             single.grad[:] = pref[None, :, None] * g + dg
             single.hess[:] = pref[None, :, None, None] * h + dh
@@ -938,7 +941,7 @@ class RecordEstimator:
         stats["clamped"] = cstats.get("clamped", 0)
         return stats
 
-    def _outline_fill(self, b, te_pos, P, N):
+    def _outline_fill(self, b, te_pos, far_v, P, N):
         """The emitters' share the proxy drops (`outline_fill`), as (grad,
         hess) of the single cache before σ_s/4π, world frame. A triangle
         takes the vertex farthest from x0 (the paper's rule), so one across
@@ -950,11 +953,11 @@ class RecordEstimator:
         fixed on the emitter: `_baseline_surface`'s gradient and
         `area_sample_hessian`). Where an occluder hides part of a light its
         rays end on the occluder, whose triangles take the light (farther),
-        so nothing is added there: the occlusion change stays the proxy's."""
+        so nothing is added there: the occlusion change stays the proxy's.
+        far_v: (P, M) each triangle's farthest vertex, the proxy's own."""
         sig = self.sigma_t
         tri, om = self.gconst["tri"], self.gconst["omega"]
         E = b.fin_e.reshape(P, N)
-        far_v = proxy.farthest_vertex(te_pos.reshape(P, N), self.gconst["radial"].tri_cols)   # (P, M)
         on = E[:, tri[:, 0]] | E[:, tri[:, 1]] | E[:, tri[:, 2]]
         drop = on & ~np.take_along_axis(E, far_v, axis=1)
         share = np.zeros(P * N)

@@ -275,7 +275,7 @@ def cell_sums(rg, P, p_idx, m, dist, first, layers, want_hess=True, stats=None, 
                          np.zeros(len(m), bool) if far is None else far, want_hess)
 
 
-def farthest_vertex(r, cols):
+def _farthest(r, cols):
     """(P, M) index of each triangle's vertex farthest from x0 (the first of
     equal ones, as argmax), from the vertices' distances r (P, N); cols the
     triangles' three slot columns (contiguous, `RadialGrid.tri_cols`)."""
@@ -331,7 +331,7 @@ def end_triangles(rg, r, layers, far, want_hess=True, stats=None, memo=None):
     if memo is not None and "node" in memo:
         vr, node = memo["vr"], memo["node"]
     else:
-        vr = farthest_vertex(r, rg.tri_cols)                          # (P, M)
+        vr = _farthest(r, rg.tri_cols)                                # (P, M)
         node = (pi * N + vr).reshape(-1)                              # far vertex, flat
         if memo is not None:
             memo.update(vr=vr, node=node)
