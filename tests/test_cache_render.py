@@ -369,6 +369,23 @@ def test_outline_fill_reaches_the_single_caches_derivatives():
     np.testing.assert_array_equal(off.records["multiple"].grad[:4], on.records["multiple"].grad[:4])
 
 
+def test_options_the_method_does_not_use_are_named_in_a_warning():
+    """An option the chosen method ignores says so instead of doing nothing
+    silently: the outline fill with cache1 (no proxy), the near-light
+    shell, the light clip and the fill with direct single scattering (no
+    single cache). Options the method uses give no such warning."""
+    sc = lamp_box()
+    ignored = lambda res: [w for w in res.warnings if "ignored" in w]
+    w = ignored(render(sc, fast(method="cache1", outline_fill=True)))
+    assert len(w) == 1 and "outline fill" in w[0] and "cache1" in w[0], w
+    res = render(sc, fast(single_scattering="direct", near_light=0.05, light_clip=0.5))
+    w = ignored(res)
+    assert len(w) == 1 and "near light and light clip act" in w[0], w
+    assert res.stats["near_light_points"] == 0
+    assert ignored(render(sc, fast(single_scattering="direct", outline_fill=True)))
+    assert not ignored(render(sc, fast(near_light=0.05, light_clip=0.5, outline_fill=True)))
+
+
 def test_cancel_stops_placement():
     sc = lamp_box()
     calls = []

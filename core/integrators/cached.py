@@ -497,6 +497,26 @@ def _plan(settings, W, H, points_per_ray):
     return out
 
 
+def _ignored_options(s, params):
+    """Warnings for options given (settings s, resolved params) that the
+    chosen method does not use: a user who asks for them should know they
+    did nothing."""
+    out = []
+    if s.outline_fill and s.method == "cache1":
+        out.append("outline fill acts on the occlusion-aware proxy of cache2-iso and "
+                   "cache2-aniso; cache1 has none, so it was ignored")
+    if s.single_scattering == "direct":
+        given = [name for name, on in (("near light", params.near_light > 0),
+                                       ("light clip", s.light_clip != 1.0),
+                                       ("outline fill", s.outline_fill)) if on]
+        if given:
+            one = len(given) == 1
+            out.append(f"{' and '.join(given)} {'acts' if one else 'act'} on the "
+                       "single-scattering cache; with direct single scattering there is "
+                       f"none, so {'it was' if one else 'they were'} ignored")
+    return out
+
+
 class _Session:
     """What both phases share: geometry, caches, the render's rays."""
 
@@ -524,6 +544,7 @@ class _Session:
     def _setup(self):
         scene, settings, caster, geom = self.scene, self.settings, self.caster, self.geom
         self.params = resolve_params(scene, settings, self.W, self.H)
+        self.warnings += _ignored_options(settings, self.params)
         loaded = None
         if settings.load_records:
             from ..records import load_cache
