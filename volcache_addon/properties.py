@@ -151,8 +151,9 @@ def _annotations():
             description="Cache methods with occlusion-aware gradients: give the single "
                         "cache's gradients back the part of each lamp or emissive mesh that "
                         "the occlusion proxy drops along its outline. Lamps a few grid cells "
-                        "wide then light the fog around them as bright as they should "
-                        "(docs/cache.md section 13)"),
+                        "wide then light the fog around them as bright as they should; "
+                        "with Sample Lamps Up Close at 0.24 m it reached the statues "
+                        "sample's error with the fewest records (docs/cache.md section 13)"),
         "error_floor": FloatProperty(
             name="Error Floor", default=0.05, min=0.0, max=100.0, soft_max=1.0,
             description="Records darker than this fraction of their cache's mean are sized "
