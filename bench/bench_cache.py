@@ -97,6 +97,11 @@ KEYS = ("Combined", "Volume")
 LAYER_KEYS = ("VolumeSingle", "VolumeMultiple")
 
 
+def _near_arg(text):
+    """--near-light: a length, or 'auto' (None)."""
+    return None if text.strip().lower() == "auto" else float(text)
+
+
 def _import():
     try:
         import volcache  # noqa: F401
@@ -292,7 +297,7 @@ def _label(row):
     if (row.get("surface_paths") or 1) > 1:
         q += f" surface-paths={row['surface_paths']}"
     if row.get("near_light") and row.get("single_scattering") != "direct":
-        q += f" near={row['near_light']:.2g}"
+        q += f" near={row['near_light']:.2g}" + ("(auto)" if row.get("near_light_auto") else "")
     if row.get("radius_max"):
         q += f" rmax={row['radius_max']:g}"
     if row.get("light_clip") not in (None, 1.0):
@@ -471,9 +476,11 @@ def main(argv=None):
     ap.add_argument("--max-ratio", type=float, nargs="+", default=[None],
                     help="cache2-aniso's axis-ratio cap(s): one run per value and --eps pair "
                          "(default: the renderer's 10)")
-    ap.add_argument("--near-light", type=float, default=None,
+    ap.add_argument("--near-light", type=_near_arg, default=None,
                     help="single cache: NEE instead of records this close to a light, in "
-                         "metres (RenderSettings.near_light; default 0: off)")
+                         "metres, or 'auto' (per lamp, core/light_shell.py; the default, as "
+                         "RenderSettings.near_light's; 0: off, as in the runs before "
+                         "docs/cache.md §14)")
     ap.add_argument("--error-floor", type=float, default=None,
                     help="the metric's luminance floor, a fraction of the cache's mean "
                          "(RenderSettings.error_floor; default 0.05)")
@@ -613,8 +620,7 @@ def main(argv=None):
                 extra["direct_samples"] = args.direct_samples
             extra["cache_bounces"] = args.cache_bounces
             extra["surface_paths"] = args.surface_paths
-            if args.near_light is not None:
-                extra["near_light"] = args.near_light
+            extra["near_light"] = args.near_light
             if args.radius_max is not None:
                 extra["radius_max"] = args.radius_max
             if args.error_floor is not None:
@@ -651,7 +657,8 @@ def main(argv=None):
                        march_stride=st["march_stride"],
                        single_scattering=s.single_scattering, direct_samples=s.direct_samples,
                        cache_bounces=s.cache_bounces, surface_paths=s.surface_paths,
-                       near_light=st.get("near_light"), radius_max=args.radius_max,
+                       near_light=st.get("near_light"), near_light_auto=s.near_light is None,
+                       radius_max=args.radius_max,
                        error_floor=args.error_floor, light_clip=s.light_clip,
                        outline_fill=s.outline_fill,
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,

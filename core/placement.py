@@ -100,15 +100,17 @@ docs/cache.md §12). The second-order metric does not stop it: its error is
 integrated over the region, and near a lamp it allows regions larger than
 the distance to the lamp.
 
-Near lights (`near_lights`, single cache, `near_light` δ; an option, off by
-default; None: 1% of the scene's diagonal). Clipped regions are as small as their
-distance to the light, so without more the shell around a lamp in the fog
-is tiled by ever smaller records (statues at 200x150: 1,402 of 1,718 single
-records sized by the clip). Points closer than δ to a light's surface are
-never pending for the single cache: the renderer samples the lamps there
-(`nee.single_scattering`), and the neighbour check ignores disagreements
-at midpoints inside the shell, where no lookup uses the records.
-docs/cache.md §12 has the measurements.
+Near lights (`near_lights`, single cache, `near_light` δ per light; by
+default sized per light by `auto_shell`, 0: off). Clipped regions are as
+small as their distance to the light, so without more the shell around a
+lamp in the fog is tiled by ever smaller records (statues at 200x150: 1,402
+of 1,718 single records sized by the clip). Points closer than δ to a
+light's surface are never pending for the single cache: the renderer
+samples the lamps there (`nee.single_scattering`), and the neighbour check
+ignores disagreements at midpoints inside the shell, where no lookup uses
+the records. `auto_shell` makes δ the distance out to which the method's
+own regions would be sized by the clip (`core/light_shell.py`).
+docs/cache.md §12 and §14 have the measurements.
 
 Gradient bound (cache2, off by default: `gradient_bound` / `grad_bound` κ).
 The second-order metric trusts the gradient; where the proxy's gradient is
@@ -163,6 +165,7 @@ import numpy as np
 from .cache_index import CacheIndex
 from .errors import Cancelled, SceneError
 from .interpolation import RadianceCache, extrapolate
+from .light_shell import shell_distances
 from .records import Records
 from .valid_region import (LUMA, default_radius_limits, first_order_regions, peak_cap,
                            second_order_regions)
@@ -181,7 +184,6 @@ MAX_ROUNDS = 64           # guard on placement rounds per batch of points
 COVERAGE_CHUNK = 1 << 16  # points per coverage query
 INDEX_CHUNK = 1 << 13     # points per index query chunk in placement (docs/cache.md §4: 2^15 measured, not better)
 LIGHT_CLIP_FLOOR = 16.0   # light clipping may shrink records down to r_min / 16
-NEAR_LIGHT = 0.01         # near-light distance when asked for None, fraction of the scene's diagonal
 
 
 @dataclass
@@ -210,9 +212,14 @@ class CacheParams:
     weight_kind: str = "smooth"
     threads: int = 0
     diag: float = 1.0
-    near_light: float = 0.0   # single cache: no records this close to a light (`near_lights`)
+    near_light: tuple = ()    # single cache, per light: no records this close to it (`near_lights`)
     light_clip: float = 1.0   # single cache: regions reach at most this fraction of the distance to a light
     outline_fill: bool = False  # second order: the estimator's `outline_fill` (docs/cache.md §13)
+
+    @property
+    def shell(self):
+        """The largest near-light distance over the lights (0: no shell)."""
+        return max(self.near_light, default=0.0)
 
     def ladder(self):
         """Cell sizes of the thinning grid: r_max, r_max/2, ... down to r_min,
@@ -283,9 +290,7 @@ def resolve_params(scene, settings, width, height):
     else:
         r_cap = {k: r_max for k in eps}
     r_cap = {k: float(min(max(v, r_min), r_max)) for k, v in r_cap.items()}
-    near = getattr(settings, "near_light", 0.0)     # RenderSettings' default: off
-    near = NEAR_LIGHT * diag if near is None else float(near)
-    return CacheParams(method=method, metric=metric, anisotropic=aniso, eps_user=eps_user,
+    params = CacheParams(method=method, metric=metric, anisotropic=aniso, eps_user=eps_user,
                        eps=eps, r_min=r_min, r_max=r_max, r_check=r_check, r_cap=r_cap,
                        max_ratio=float(getattr(settings, "max_ratio", DEFAULT_MAX_RATIO)),
                        grad_bound=getattr(settings, "gradient_bound", DEFAULT_GRAD_BOUND),
@@ -293,9 +298,30 @@ def resolve_params(scene, settings, width, height):
                        floor=float(getattr(settings, "error_floor", DEFAULT_FLOOR)),
                        directions=int(settings.directions), steps=int(settings.record_steps),
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
-                       threads=int(settings.threads), diag=diag, near_light=near,
+                       threads=int(settings.threads), diag=diag,
                        light_clip=float(getattr(settings, "light_clip", 1.0)),
                        outline_fill=bool(getattr(settings, "outline_fill", False)))
+    near = getattr(settings, "near_light", 0.0)     # RenderSettings' default: off
+    if near is None:
+        params.near_light = auto_shell(scene, params)
+    else:
+        params.near_light = (float(near),) * len(scene.lights)
+    return params
+
+
+def auto_shell(scene, params):
+    """Per light: the near-light shell where the method's own regions would
+    be sized by the light clip, not by its metric (`core/light_shell.py`)."""
+    def radii_of(L, grad, hess):
+        return regions(params, L, grad, hess, "single")[1]
+
+    def distance(light, x):
+        got = light_distance(light, x)
+        return got[1][np.argsort(got[0])]
+
+    r_hi = params.r_max if params.metric == "first-order" else params.r_cap["single"]
+    return shell_distances(scene, radii_of, params.light_clip, params.r_min / LIGHT_CLIP_FLOOR,
+                           r_hi, distance)
 
 
 # --------------------------------------------------------------------------- regions
@@ -317,21 +343,25 @@ def make_records(params, positions, est, floor_lum, which):
           & np.isfinite(hess.reshape(len(L), -1)).all(axis=1))
     if not ok.all():
         L, grad, hess, positions = L[ok], grad[ok], hess[ok], positions[ok]
-    Lm = metric_L(L, floor_lum)
+    axes, radii = regions(params, metric_L(L, floor_lum), grad, hess, which)
+    if params.metric == "second-order" and params.peak_cap:
+        # the stored gradient's rise over the region <= its own quadratic's peak rise
+        s = peak_cap(axes, radii, np.einsum("c,nci->ni", LUMA, grad),
+                     np.einsum("c,ncij->nij", LUMA, hess))
+        grad = grad * s[:, None, None]
+    return Records(position=positions, L=L, grad=grad, hess=hess, axes=axes, radii=radii), ok
+
+
+def regions(params, Lm, grad, hess, which):
+    """The method's valid regions (axes, radii) of cache `which` for metric
+    radiance Lm (N, 3) (`metric_L`), its gradient (N, 3, 3) (the baseline's
+    for the first-order metric) and Hessian (N, 3, 3, 3)."""
     eps = params.eps[which]
     if params.metric == "first-order":
-        axes, radii = first_order_regions(Lm, grad, eps, params.r_min, params.r_max)
-    else:
-        axes, radii = second_order_regions(Lm, hess, eps, params.r_min, params.r_cap[which],
-                                           anisotropic=params.anisotropic,
-                                           max_ratio=params.max_ratio, grad=grad,
-                                           kappa=params.grad_bound)
-        if params.peak_cap:
-            # the stored gradient's rise over the region <= its own quadratic's peak rise
-            s = peak_cap(axes, radii, np.einsum("c,nci->ni", LUMA, grad),
-                         np.einsum("c,ncij->nij", LUMA, hess))
-            grad = grad * s[:, None, None]
-    return Records(position=positions, L=L, grad=grad, hess=hess, axes=axes, radii=radii), ok
+        return first_order_regions(Lm, grad, eps, params.r_min, params.r_max)
+    return second_order_regions(Lm, hess, eps, params.r_min, params.r_cap[which],
+                                anisotropic=params.anisotropic, max_ratio=params.max_ratio,
+                                grad=grad, kappa=params.grad_bound)
 
 
 # --------------------------------------------------------------------------- thinning
@@ -364,38 +394,49 @@ def _seed(*parts):
 
 # --------------------------------------------------------------------------- light surfaces
 
+def light_distance(light, x, within=np.inf):
+    """Distance from points x (n, 3) to the surface of one light rays pass
+    through (an area light's polygon, bounded by its rectangle; a sphere
+    light's or soft point light's sphere): (indices, distances) of the
+    points that may be closer than `within` to it (a bounding-sphere test
+    first: march points are millions), or None for a light without such a
+    surface."""
+    x = np.asarray(x, np.float64).reshape(-1, 3)
+    if light.kind == "area":
+        u, v = np.asarray(light.u_axis, float), np.asarray(light.v_axis, float)
+        lu, lv = np.linalg.norm(u), np.linalg.norm(v)
+        if not (lu > 0 and lv > 0):
+            return None
+        bound = 0.5 * np.hypot(lu, lv)
+    elif light.kind in ("sphere", "soft_point"):
+        # a soft point light's disk faces x, so its nearest point is the
+        # centre; its sphere is the scale of its near field all the same
+        # (world_fog, its lamp made soft, 80x60, eps 0.1: VolumeSingle 12%
+        # bright about the lamp with the centre, 4% with the sphere)
+        bound = float(light.radius)
+    else:
+        return None
+    i, q = _near_bound(x, light.position, bound + within)
+    if light.kind == "area":
+        a = np.clip(q @ (u / lu), -lu / 2, lu / 2)
+        b = np.clip(q @ (v / lv), -lv / 2, lv / 2)
+        dist = np.linalg.norm(q - a[:, None] * (u / lu) - b[:, None] * (v / lv), axis=1)
+    else:
+        dist = np.abs(np.linalg.norm(q, axis=1) - bound)
+    return i, dist
+
+
 def light_distances(scene, x, within=np.inf):
     """Distance from points x (n, 3) to the nearest surface of a light rays
-    pass through (area lights: their polygon, bounded by its rectangle;
-    sphere lights and soft point lights: their sphere), inf without such
-    lights. With `within`, points farther than that from every light may get
-    inf instead of their distance (a bounding-sphere test first: march
-    points are millions)."""
+    pass through (`light_distance`), inf without such lights. With `within`,
+    points farther than that from every light may get inf instead of their
+    distance."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
     out = np.full(len(x), np.inf)
     for light in scene.lights:
-        if light.kind == "area":
-            u, v = np.asarray(light.u_axis, float), np.asarray(light.v_axis, float)
-            lu, lv = np.linalg.norm(u), np.linalg.norm(v)
-            if not (lu > 0 and lv > 0):
-                continue
-            bound = 0.5 * np.hypot(lu, lv)
-        elif light.kind in ("sphere", "soft_point"):
-            # a soft point light's disk faces x, so its nearest point is the
-            # centre; its sphere is the scale of its near field all the same
-            # (world_fog, its lamp made soft, 80x60, eps 0.1: VolumeSingle 12%
-            # bright about the lamp with the centre, 4% with the sphere)
-            bound = float(light.radius)
-        else:
-            continue
-        i, q = _near_bound(x, light.position, bound + within)
-        if light.kind == "area":
-            a = np.clip(q @ (u / lu), -lu / 2, lu / 2)
-            b = np.clip(q @ (v / lv), -lv / 2, lv / 2)
-            dist = np.linalg.norm(q - a[:, None] * (u / lu) - b[:, None] * (v / lv), axis=1)
-        else:
-            dist = np.abs(np.linalg.norm(q, axis=1) - bound)
-        out[i] = np.minimum(out[i], dist)
+        got = light_distance(light, x, within)
+        if got is not None:
+            out[got[0]] = np.minimum(out[got[0]], got[1])
     return out
 
 
@@ -411,13 +452,20 @@ def _near_bound(x, centre, r):
 
 def near_lights(scene, x, distance):
     """Per point: closer than `distance` to the surface of a light rays pass
-    through (`light_distances`): the single cache's near-light shell, which
-    gets no records (module docstring, "Near lights"). distance <= 0: no
-    point is near."""
+    through (`light_distance`): the single cache's near-light shell, which
+    gets no records (module docstring, "Near lights"). `distance`: one for
+    every light, or one per light of `scene.lights` (`CacheParams.near_light`);
+    <= 0: no point is near that light."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
-    if not distance > 0:
-        return np.zeros(len(x), bool)
-    return light_distances(scene, x, within=distance) < distance
+    dist = np.broadcast_to(np.asarray(distance, np.float64), (len(scene.lights),))
+    out = np.zeros(len(x), bool)
+    for light, d in zip(scene.lights, dist):
+        if not d > 0:
+            continue
+        got = light_distance(light, x, within=d)
+        if got is not None:
+            out[got[0][got[1] < d]] = True
+    return out
 
 
 def clip_at_lights(scene, rec, r_floor, fraction=1.0):
@@ -740,7 +788,7 @@ class Placer:
 
     def _near_light(self, k):
         """The near-light shell test of cache k (`near_lights`), or None."""
-        if k != "single" or not self.params.near_light > 0:
+        if k != "single" or not self.params.shell > 0:
             return None
         return lambda p: near_lights(self.scene, p, self.params.near_light)
 

@@ -90,7 +90,7 @@ class RenderSettings:
     surface_paths: int = 1             # cache methods: tails per camera sample (K > 1: own camera rays)
     single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
     direct_samples: int = 4            # "direct": light samples per camera ray and light
-    near_light: float | None = 0.0     # single cache: NEE, not records, this close to a light (m); 0: off, None: 1% of the scene diagonal
+    near_light: float | None = None    # single cache: NEE, not records, this close to a light (m); None: per light, where the clip would size the records (core/light_shell.py); 0: off (the paper)
     light_clip: float = 1.0            # single cache: a region reaches at most this fraction of its distance to a light
     outline_fill: bool = False         # cache2: the emitters' share the proxy drops at their outlines (docs/cache.md §13)
     load_records: str | None = None    # a cache file (save_cache) to start from

@@ -138,13 +138,15 @@ def test_settings_map_to_the_core(registered):
     p.surface_paths = 3
     assert to_render_settings(p).surface_paths == 3
     p.surface_paths = 1
-    # near lamps: off by default; on, a distance or (0) the core's own
-    assert not p.near_light_direct and to_render_settings(p).near_light == 0.0
-    p.near_light_direct = True
-    assert to_render_settings(p).near_light is None
+    # near lamps: on by default, sized per lamp (None, the core's default);
+    # a distance; or off
+    assert p.near_light_direct and to_render_settings(p).near_light is None
+    assert RenderSettings().near_light is None
     p.near_light = 0.3
     assert to_render_settings(p).near_light == pytest.approx(0.3)
-    p.near_light_direct, p.near_light = False, 0.0
+    p.near_light_direct = False
+    assert to_render_settings(p).near_light == 0.0
+    p.near_light_direct, p.near_light = True, 0.0
     # the lamp clip and the error floor: the core's defaults, then what is set
     d = RenderSettings()
     s = to_render_settings(p)

@@ -102,8 +102,9 @@ def test_fog_next_to_a_light_is_estimated_directly():
     scattering from light samples, not from records. With a distance that
     holds the whole box nothing is cached for single scattering and every
     layer matches the path tracer within noise (image means, two seeds
-    each; the multiple cache record-free, as above); by default (0) every
-    point is the cache's, and None asks for 1% of the scene's diagonal."""
+    each; the multiple cache record-free, as above); at 0 every point is the
+    cache's, and by default (None) the shell is sized per lamp
+    (light_shell)."""
     sc = lamp_box()
     res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4,
                            near_light=10.0, seed=s))
@@ -115,13 +116,15 @@ def test_fog_next_to_a_light_is_estimated_directly():
         assert st["near_light"] == 10.0 and st["light_clip"] == 1.0
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
-    off = render(sc, fast()).stats
+    off = render(sc, fast(near_light=0.0)).stats
     assert off["near_light_points"] == 0
     assert off["render_lookups_per_cache"]["single"] == off["march_points"]
-    auto = render(sc, fast(near_light=None)).stats
-    from volcache.core.placement import scene_diagonal
-    assert auto["near_light"] == pytest.approx(0.01 * scene_diagonal(sc))
-    assert 0 < auto["near_light_points"] < 0.1 * auto["march_points"]
+    auto = render(sc, fast()).stats          # None, the default
+    from volcache.core.placement import auto_shell, resolve_params
+    shell = auto_shell(sc, resolve_params(sc, fast(), sc.width, sc.height))
+    assert auto["near_light_lights"] == pytest.approx(list(shell))
+    assert auto["near_light"] == pytest.approx(max(shell)) and max(shell) > 0
+    assert 0 < auto["near_light_points"] < 0.25 * auto["march_points"]   # 0.42 m of a 2 m box
     assert auto["records"]["single"] < off["records"]["single"]
     with pytest.raises(SceneError, match="near light distance must be >= 0"):
         render(sc, fast(near_light=-1.0))
@@ -298,8 +301,10 @@ def test_layers_stats_and_records():
     assert st["records"]["single"] > 0 and st["records"]["multiple"] > 0
     assert st["uncovered_lookups"] == 0
     per = st["render_lookups_per_cache"]
-    assert per["single"] == st["march_points"] and sum(per.values()) == st["render_lookups"]
-    assert st["near_light"] == 0.0 and st["near_light_points"] == 0
+    # by default the shell about the lamp takes its points from the cache
+    assert st["near_light"] > 0 and st["near_light_points"] > 0
+    assert per["single"] + st["near_light_points"] == st["march_points"]
+    assert sum(per.values()) == st["render_lookups"]
     from volcache.core.integrators.cached import MULTIPLE_EVERY
     assert abs(per["multiple"] * MULTIPLE_EVERY / st["march_points"] - 1) < 0.15, per
     assert st["cache_queries"] >= st["render_lookups"]
@@ -356,7 +361,9 @@ def test_outline_fill_reaches_the_single_caches_derivatives():
     sc = lamp_box()
     assert not resolve_params(sc, fast(), 8, 8).outline_fill
     assert resolve_params(sc, fast(outline_fill=True), 8, 8).outline_fill
-    off, on = (render(sc, fast(outline_fill=f)) for f in (False, True))
+    # no shell: its points would leave the first round smaller than the
+    # common prefix of positions compared below
+    off, on = (render(sc, fast(outline_fill=f, near_light=0.0)) for f in (False, True))
     assert (off.stats["outline_fill"], on.stats["outline_fill"]) == (False, True)
     a, b = off.records["single"], on.records["single"]
     m = min(len(a), len(b))

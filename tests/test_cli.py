@@ -125,7 +125,9 @@ BAD = [
     (["render", "SCENE", "-o", "out.exr", "--surface-paths", "0"],
      "argument --surface-paths: '0' is out of range (an integer >= 1)"),
     (["render", "SCENE", "-o", "out.exr", "--near-light", "-0.1"],
-     "argument --near-light: '-0.1' is out of range (a length >= 0)"),
+     "argument --near-light: '-0.1' is out of range (a length >= 0 or 'auto')"),
+    (["render", "SCENE", "-o", "out.exr", "--near-light", "far"],
+     "argument --near-light: 'far' is not a length >= 0 or 'auto'"),
     (["render", "SCENE", "-o", "out.exr", "--light-clip", "0"],
      "argument --light-clip: '0' is out of range (a fraction in (0, 1])"),
     (["render", "SCENE", "-o", "out.exr", "--light-clip", "1.5"],
@@ -226,10 +228,14 @@ def test_render_in_process_writes_exr_png_stats(tmp_path, scene_file, monkeypatc
                    "--surface-paths", "2", "--quiet"])
     assert rc == 0 and not calls[-1].cache_bounces and calls[-1].march_stride == 4
     assert calls[-1].surface_paths == 2
-    assert calls[-1].near_light == 0.0
+    assert calls[-1].near_light is None              # auto, the core's default
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
                    "cache1", "--near-light", "0.25", "--quiet"])
     assert rc == 0 and calls[-1].near_light == 0.25
+    for text, want in (("0", 0.0), ("AUTO", None)):
+        rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",
+                       "cache1", "--near-light", text, "--quiet"])
+        assert rc == 0 and calls[-1].near_light == want
     assert calls[-1].light_clip == 1.0 and calls[-1].error_floor == 0.05
     assert not calls[-1].outline_fill
     rc = cli.main(["render", str(scene_file), "-o", str(tmp_path / "c.exr"), "--method",

@@ -315,9 +315,13 @@ def test_cover_places_records_until_every_point_is_covered():
     pl = placer_for(sc)
     added = pl.cover(x)
     assert added["single"] > 0 and added["multiple"] > 0
+    # the single cache covers all but the shell about the lamp (the default's)
+    near = near_lights(sc, x, pl.params.near_light)
+    assert pl.params.shell > 0 and 0 < near.sum() < 0.2 * len(x)
     for k in CACHES:
         assert len(pl.rec[k]) == added[k]
-        assert (pl.cache(k).coverage(x) > 0).all(), k
+        y = x[~near] if k == "single" else x
+        assert (pl.cache(k).coverage(y) > 0).all(), k
         r = pl.rec[k]
         # below r_min only where clipped at the lamp (single scattering)
         floor = pl.params.r_min / (LIGHT_CLIP_FLOOR if k == "single" else 1.0)
@@ -348,10 +352,10 @@ def test_no_single_records_next_to_a_light():
     # a layer through the lamp (its square is [-0.3, 0.3]^2 at z = 1.9)
     x[:300] = np.c_[np.random.default_rng(3).uniform(-0.25, 0.25, (300, 2)),
                     np.linspace(1.86, 1.94, 300)]
-    off = placer_for(sc)
+    off = placer_for(sc, near_light=0.0)
     off.cover(x)
     pl = placer_for(sc, near_light=0.05)
-    assert pl.params.near_light == 0.05
+    assert pl.params.near_light == (0.05,) and pl.params.shell == 0.05
     pl.cover(x)
     near = near_lights(sc, x, 0.05)
     assert 250 < near.sum() < 600 and pl.stats.near_light_points == near.sum()

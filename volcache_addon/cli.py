@@ -52,6 +52,13 @@ def _number(kind, lo=None, hi=None, lo_open=False, what="a number"):
     return parse
 
 
+def _length_or_auto(text):
+    """--near-light: 'auto' (None: per lamp, core/light_shell.py) or a length >= 0."""
+    if text.strip().lower() == "auto":
+        return None
+    return _number(float, 0, what="a length >= 0 or 'auto'")(text)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         # argparse's own exit code for bad usage is already 2; keep its format
@@ -156,14 +163,14 @@ def build_parser():
                    default=d.direct_samples, metavar="N",
                    help=f"with --single-scattering direct: light samples per camera ray and "
                         f"light (default: {d.direct_samples})")
-    c.add_argument("--near-light", type=_number(float, 0, what="a length >= 0"), default=0.0,
-                   metavar="M",
+    c.add_argument("--near-light", type=_length_or_auto, default=d.near_light, metavar="M|auto",
                    help="with the single-scattering cache: march points closer than M to a "
                         "lamp's surface sample the lamps instead of looking the cache up, and "
-                        "get no records (default: 0, off: the paper's cache everywhere; about "
-                        "1%% of the scene's diagonal saves most records next to lamps in the "
-                        "fog, but may slow placement and darken the fog just outside; "
-                        "docs/cache.md §12)")
+                        "get no records. Default 'auto': per lamp, as far out as the cache's "
+                        "own regions would be cut short at the lamp by --light-clip, where "
+                        "they would tile its surroundings with small records (smaller at a "
+                        "smaller --eps-single; docs/cache.md §14); 0: off, the paper's cache "
+                        "everywhere")
     c.add_argument("--light-clip", type=_number(float, 0, 1, lo_open=True,
                                                 what="a fraction in (0, 1]"),
                    default=d.light_clip, metavar="F",

@@ -124,18 +124,19 @@ def _annotations():
             description="With Direct single scattering: lamp samples per camera ray and "
                         "lamp. More give smoother light shafts at a cost per sample"),
         "near_light_direct": BoolProperty(
-            name="Sample Lamps Up Close", default=False,
-            description="With Cache single scattering: right next to a lamp's surface, "
-                        "sample the lamps instead of using cache records. Records there "
-                        "would have to be tiny (no record may reach through a lamp), so "
-                        "this saves most of them, but it may take longer to place the "
-                        "others, and a wide shell can darken the fog just outside it "
-                        "(docs/cache.md section 12)"),
+            name="Sample Lamps Up Close", default=True,
+            description="With Cache single scattering: next to a lamp's surface, sample "
+                        "the lamps instead of using cache records. Records there would be "
+                        "cut short by the Lamp Clip (no record may reach through a lamp) "
+                        "and tile the lamp's surroundings; off: the paper's cache "
+                        "everywhere (docs/cache.md section 14)"),
         "near_light": FloatProperty(
             name="Up to", default=0.0, min=0.0, max=100.0, soft_max=2.0,
             subtype='DISTANCE', unit='LENGTH', precision=3,
             description="How close to a lamp's surface the lamps are sampled instead "
-                        "of cached (0: 1% of the scene's size)"),
+                        "of cached (0: automatic, per lamp: as far out as the cache's own "
+                        "records would be cut short by the Lamp Clip; smaller at a smaller "
+                        "Single Error)"),
         "light_clip": FloatProperty(
             name="Lamp Clip", default=1.0, min=0.05, max=1.0, subtype='FACTOR',
             description="With Cache single scattering: no record reaches farther than this "

@@ -506,7 +506,7 @@ def _ignored_options(s, params):
         out.append("outline fill acts on the occlusion-aware proxy of cache2-iso and "
                    "cache2-aniso; cache1 has none, so it was ignored")
     if s.single_scattering == "direct":
-        given = [name for name, on in (("near light", params.near_light > 0),
+        given = [name for name, on in (("near light", bool(s.near_light)),  # None (auto): no ask
                                        ("light clip", s.light_clip != 1.0),
                                        ("outline fill", s.outline_fill)) if on]
         if given:
@@ -772,7 +772,7 @@ class _Session:
                 if k not in self.placer.active:
                     continue
                 pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
-                if k == "single" and self.params.near_light > 0:
+                if k == "single" and self.params.shell > 0:
                     L, ws, ok = self._single_near_lights(pts, pass_i, b_i, caches[k], out)
                 else:
                     L, ws, ok = caches[k].lookup(pts)
@@ -918,7 +918,8 @@ class _Session:
             "shadow_rays": self.tracer.shadow_rays,
             "point_light_direct_rays": getattr(self, "direct_rays", 0),
             "tail_camera_rays": getattr(self, "tail_rays", 0),
-            "near_light": params.near_light,
+            "near_light": params.shell,
+            "near_light_lights": list(params.near_light),
             "light_clip": params.light_clip,
             "outline_fill": params.outline_fill,
             "near_light_points": getattr(self, "near_light_points", 0),
