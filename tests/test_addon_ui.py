@@ -104,6 +104,18 @@ def test_render_panels_poll_and_draw_for_every_method(registered):
                        "volcache.clear_records", "volcache.apply_preset"}
         warned = any(kind == "label" and "not available yet" in text for kind, text in drawn)
         assert warned == (not properties.method_available(ident))
+    # "Up to" 0 is the shell sized per lamp, and the panel says so
+    def hinted():
+        ctx = SimpleNamespace(scene=sc, engine="VOLCACHE")
+        drawn = [d for panel in render_panels for d in draw(bpy, panel, ctx)]
+        return ("label", ui.AUTO_SHELL_HINT) in drawn
+    sc.volcache.method = "CACHE2_ANISO"
+    assert sc.volcache.near_light_direct and sc.volcache.near_light == 0.0 and hinted()
+    sc.volcache.near_light = 0.5
+    assert not hinted()
+    sc.volcache.near_light, sc.volcache.near_light_direct = 0.0, False
+    assert not hinted()
+    sc.volcache.near_light_direct = True
     # the panels belong to the VolCache engine only
     for panel in render_panels:
         assert not panel.poll(SimpleNamespace(scene=sc, engine="CYCLES"))

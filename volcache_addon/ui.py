@@ -17,6 +17,7 @@ import bpy
 from . import properties
 
 ENGINE = 'VOLCACHE'
+AUTO_SHELL_HINT = "Up to 0: sized per lamp"
 
 # 'BLENDER_RENDER' panels that make no sense for VolCache.
 EXCLUDE_PANELS = {
@@ -129,6 +130,11 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         row = sub.row()
         row.active = props.single_scattering == "CACHE" and props.near_light_direct
         row.prop(props, "near_light")
+        if props.near_light_direct and props.near_light == 0.0:
+            # 0 is not "no distance": the shell is sized per lamp (core/light_shell.py)
+            hint = sub.row()
+            hint.active = props.single_scattering == "CACHE"
+            hint.label(text=AUTO_SHELL_HINT)
         sub.prop(props, "light_clip")
         row = sub.row()
         row.active = props.single_scattering == "CACHE" and props.method != "CACHE1"
