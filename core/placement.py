@@ -301,7 +301,7 @@ def resolve_params(scene, settings, width, height):
                        threads=int(settings.threads), diag=diag,
                        light_clip=float(getattr(settings, "light_clip", 1.0)),
                        outline_fill=bool(getattr(settings, "outline_fill", False)))
-    near = getattr(settings, "near_light", 0.0)     # RenderSettings' default: off
+    near = getattr(settings, "near_light", 0.0)     # RenderSettings' default: None, per light
     if near is None:
         params.near_light = auto_shell(scene, params)
     else:
@@ -316,8 +316,7 @@ def auto_shell(scene, params):
         return regions(params, L, grad, hess, "single")[1]
 
     def distance(light, x):
-        got = light_distance(light, x)
-        return got[1][np.argsort(got[0])]
+        return light_distance(light, x)[1]     # no bound: every point, in order
 
     r_hi = params.r_max if params.metric == "first-order" else params.r_cap["single"]
     return shell_distances(scene, radii_of, params.light_clip, params.r_min / LIGHT_CLIP_FLOOR,
