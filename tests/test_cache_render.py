@@ -256,6 +256,25 @@ def test_save_and_load_reproduce_the_same_image_bit_for_bit(tmp_path):
     assert c.stats["uncovered_lookups"] == 0
 
 
+def test_cli_summary_names_the_shell(tmp_path, capsys):
+    """The render's summary says how far from the lamps the fog was
+    light-sampled, and says nothing of it with the shell off."""
+    from volcache.volcache_addon.cli import main
+    scene = tmp_path / "lamp.npz"
+    lamp_box().save(scene)
+    common = [str(scene), "-o", str(tmp_path / "a.exr"), "--method", "cache2-aniso", "--spp",
+              "1", "--directions", "16", "--no-png"]
+    assert main(["render", *common]) == 0
+    out = capsys.readouterr().out
+    from volcache.core.placement import resolve_params
+    sc = lamp_box()
+    shell = resolve_params(sc, RenderSettings(method="cache2-aniso"), sc.width, sc.height).shell
+    assert shell > 0
+    assert f"lamps sampled, not cached, within {shell:.3g} m of their surfaces" in out, out
+    assert main(["render", *common, "--near-light", "0"]) == 0
+    assert "lamps sampled" not in capsys.readouterr().out
+
+
 def test_cli_records_round_trip(tmp_path):
     from volcache.volcache_addon.cli import main
     scene = tmp_path / "lamp.npz"

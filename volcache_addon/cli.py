@@ -595,6 +595,10 @@ def cmd_render(args):
                   f"(placing {result.stats['time_placing']:.2f} s, rendering "
                   f"{result.stats['time_rendering']:.2f} s)"
                   + (f", written to {args.records}" if args.records else ""))
+            shell = result.stats.get("near_light", 0.0)
+            if shell > 0 and settings.single_scattering == "cache":
+                print(f"  lamps sampled, not cached, within {shell:.3g} m of their surfaces "
+                      f"({result.stats['near_light_points']} march points; --near-light)")
     return EXIT_OK
 
 
