@@ -69,8 +69,9 @@ def disk_solid_angle(d, u, radius):
 
 
 def polygon_corners(light):
-    """An area light's outline as corners (m, 3), counter-clockwise about its
-    normal: the rectangle, or an ellipse as ELLIPSE_SIDES corners."""
+    """An area light's outline as corners (m, 3) in order around it (the
+    winding does not matter: Ω is unsigned): the rectangle, or an ellipse
+    as ELLIPSE_SIDES corners."""
     c, u, v = (np.asarray(a, np.float64) for a in (light.position, light.u_axis, light.v_axis))
     if getattr(light, "shape", "rectangle") == "ellipse":
         t = np.linspace(0.0, 2.0 * np.pi, ELLIPSE_SIDES, endpoint=False)
