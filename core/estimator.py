@@ -165,6 +165,10 @@ class EstimatorSettings:
       outlines drop (`_outline_fill`); off (the default): the proxy alone,
       as the paper;
     multiple: False skips the multiple-scattering cache (left at zero);
+    single_skip: LightSet indices of lights the single cache leaves out (the
+      renderer samples them along its camera rays): their single scattering
+      is in no single estimate, value or derivative (it still lights the
+      medium the multiple cache sees);
     batch: march points per batch (memory bound)."""
 
     directions: object = 4096
@@ -179,6 +183,7 @@ class EstimatorSettings:
     proxy: bool = True
     outline_fill: bool = False
     multiple: bool = True
+    single_skip: tuple = ()
     batch: int = 1 << 19
     threads: int = 0
 
@@ -271,7 +276,8 @@ class _Batch:
 
     PER_RAY = ("d", "hit", "t_s", "T_s", "n_f", "m_end", "t_e", "fin_e", "Le", "T_e", "n_e",
                "Lr")   # (P N, ...), grouped by point
-    PER_POINT = ("x0", "R", "dg", "dh", "tk", "mu", "Tk", "live", "TJ", "Jw", "keep", "pk_")
+    PER_POINT = ("x0", "R", "dg", "dh", "tk", "mu", "Tk", "live", "TJ", "Jw", "keep", "pk_",
+                 "left_out")
 
     def __init__(self, **kw):
         self.__dict__.update(kw)
@@ -471,14 +477,14 @@ def _spot_factor(light, u, dist, want_hess):
     return A, g, H
 
 
-def delta_lights(x0, lights, caster, geom, want_hess=True):
+def delta_lights(x0, lights, caster, geom, want_hess=True, which=None):
     """Single scattering from delta lights at points x0 (P, 3): closed-form
     value, gradient and Hessian of σ_s/(4π) I A(ω) T / d² (point, spot) and
     σ_s/(4π) E T (sun of angle 0), times the shadow ray's visibility (whose
     change is not differentiated). The medium's transmittance T is the
     measured one, its derivatives the homogeneous ones (exact in a medium that
     fills the segment). Returns value (P, 3), grad (P, 3, 3), hess (P, 3, 3, 3)
-    and the number of shadow rays."""
+    and the number of shadow rays. `which`: only these LightSet indices."""
     P = len(x0)
     val = np.zeros((P, 3))
     grad = np.zeros((P, 3, 3))
@@ -487,8 +493,8 @@ def delta_lights(x0, lights, caster, geom, want_hess=True):
     pref = geom.sigma_s * INV_4PI
     rays = 0
     eye = np.eye(3)
-    for light in lights.lights:
-        if not light.delta:
+    for i, light in enumerate(lights.lights):
+        if not light.delta or (which is not None and i not in which):
             continue
         if isinstance(light, SunSampler):
             w = np.broadcast_to(light.dir, (P, 3)).copy()
@@ -555,6 +561,13 @@ class RecordEstimator:
         from .integrators.path_tracer import _Tracer
         self.tracer = _Tracer(scene, None, caster, geom)
         self.lights = self.tracer.lights
+        # the single cache's lights: all but `single_skip` (LightSet indices)
+        self.single_skip = frozenset(int(i) for i in self.settings.single_skip)
+        if any(not 0 <= i < len(self.lights) for i in self.single_skip):
+            raise ValueError(f"single_skip {sorted(self.single_skip)}: the scene has "
+                             f"{len(self.lights)} lights")
+        self.single_lights = (None if not self.single_skip else
+                              frozenset(range(len(self.lights))) - self.single_skip)
         self.radiance = _VertexRadiance(scene, caster, geom, self.lights, self.tracer)
         self.grid = self.settings.grid()
         self.gconst = proxy.grid_constants(self.grid)
@@ -689,8 +702,10 @@ class RecordEstimator:
 
         # ---- single: value by next-event estimation at x, delta lights exactly
         ta = time.perf_counter()
-        single.L[:] = self._nee_value(x0, rng, stats)
-        dv, dg, dh, dr = delta_lights(x0, self.lights, self.caster, self.geom, want_hess=deriv)
+        held = self.single_lights
+        single.L[:] = self._nee_value(x0, rng, stats, held)
+        dv, dg, dh, dr = delta_lights(x0, self.lights, self.caster, self.geom, want_hess=deriv,
+                                      which=held)
         stats["nee_rays"] += dr
         single.L += dv
         stats["time_radiance"] += time.perf_counter() - ta
@@ -773,6 +788,20 @@ class RecordEstimator:
         if not deriv:
             return single, multiple
 
+        # the lights the single cache leaves out (the renderer samples them
+        # along its camera rays) still light the medium: the multiple
+        # cache's control variate c = J(x) needs their single scattering too
+        # (drawn after every value, so the values do not depend on single_skip)
+        left_out = None
+        if self.single_skip and mult:
+            ta = time.perf_counter()
+            left_out = self._nee_value(x0, rng, stats, self.single_skip)
+            lv, _, _, lr = delta_lights(x0, self.lights, self.caster, self.geom,
+                                        want_hess=False, which=self.single_skip)
+            stats["nee_rays"] += lr
+            left_out += lv
+            stats["time_radiance"] += time.perf_counter() - ta
+
         # ---- derivatives (their inputs, kept for `_derivatives`)
         ta, ca = time.perf_counter(), time.process_time()
         t_e, Le, n_e, T_e, fin_e = self._emitters(o, d, hit, hits, t_s, T_s, n_geo)
@@ -781,6 +810,8 @@ class RecordEstimator:
         ctx = _Batch(x0=x0, R=R, d=d, hit=hit, t_s=t_s, T_s=T_s, n_f=n_f,
                      m_end=m_end, t_e=t_e, fin_e=fin_e, Le=Le, T_e=T_e, n_e=n_e,
                      dg=dg, dh=dh, mult=mult, source=source)
+        if left_out is not None:
+            ctx.left_out = left_out
         if mult:
             ctx.__dict__.update(tk=tk, mu=mu, Tk=Tk, live=live, TJ=TJ, Jw=Jw, keep=keep,
                                 pk_=pk_, Lr=Lr,
@@ -821,7 +852,9 @@ class RecordEstimator:
         (inf: none), radiance Le and the light's normal there."""
         t = np.full(len(o), np.inf)
         Le, n = np.zeros((len(o), 3)), np.zeros((len(o), 3))
-        for _, light in self.lights.hittable:
+        for i, light in self.lights.hittable:
+            if i in self.single_skip:
+                continue
             tl, Ll = light.intersect(o, d, np.minimum(tmax, t))
             c = np.flatnonzero(tl < t)
             if len(c):
@@ -855,7 +888,7 @@ class RecordEstimator:
                 Le[c] = self.emission[self.material[hits.tri[c]]]
                 n_e[c] = n_geo[c]
         esc = ~hit & ~np.isfinite(t_e)
-        distant = [l for _, l in self.lights.distant]
+        distant = [l for i, l in self.lights.distant if i not in self.single_skip]
         if distant and esc.any():
             c = np.nonzero(esc)[0]
             for light in distant:
@@ -922,8 +955,12 @@ class RecordEstimator:
             # same triangles
             ts_pos = np.where(hit, t_s, self.far)
             if s.proxy:
-                c = (np.asarray(source(x0), np.float64).reshape(P, 3) if source is not None
-                     else single.L + multiple.L)
+                if source is not None:
+                    c = np.asarray(source(x0), np.float64).reshape(P, 3)
+                else:
+                    c = single.L + multiple.L
+                    if getattr(b, "left_out", None) is not None:
+                        c = c + b.left_out
                 self._multiple_proxy(b, c, ts_pos, multiple, cstats, stats, memo)
             # baseline, multiple: surface samples + march samples (strata >= 1)
             C = np.tile(w, P)[:, None] * T_s * Lr
@@ -1017,13 +1054,14 @@ class RecordEstimator:
         multiple.grad[:], multiple.hess[:] = proxy.to_world(R, mg + gm, mh + hm)
 
     # ------------------------------------------------------------------ pieces
-    def _nee_value(self, x0, rng, stats):
-        """Single scattering at x0 from the non-delta lights: light sampling,
-        `light_samples` stratified samples per point (`nee.single_scattering`)."""
+    def _nee_value(self, x0, rng, stats, which=None):
+        """Single scattering at x0 from the non-delta lights (of `which`):
+        light sampling, `light_samples` stratified samples per point
+        (`nee.single_scattering`)."""
         if not self.medium:
             return np.zeros((len(x0), 3))
         v, rays = nee.single_scattering(self.lights, self.caster, self.geom, x0, rng,
-                                        int(self.settings.light_samples))
+                                        int(self.settings.light_samples), which=which)
         stats["nee_rays"] += rays
         return v
 

@@ -14,16 +14,20 @@ import numpy as np
 from .sampling import INV_4PI, pixel_offsets
 
 
-def single_scattering(lights, caster, geom, x0, rng, samples):
+def single_scattering(lights, caster, geom, x0, rng, samples, which=None):
     """(values (P, 3), shadow rays traced) at points x0 (P, 3): `samples`
     stratified light samples per point (`pixel_offsets`), each light picked
-    by the LightSet's selection probabilities among the non-delta lights.
+    by the LightSet's selection probabilities among the non-delta lights
+    (of the LightSet indices `which`, if given: the lights a cache holds).
     Point and spot lights are left out (their closed forms are added where
-    they are needed, `estimator.delta_lights`)."""
+    they are needed, `estimator.delta_lights`). No lights: no random numbers
+    drawn."""
     x0 = np.asarray(x0, np.float64).reshape(-1, 3)
     P = len(x0)
     sigma_s = np.asarray(geom.sigma_s, np.float64)
-    nd = np.array([i for i, l in enumerate(lights.lights) if not l.delta], np.int64)
+    allowed = range(len(lights.lights)) if which is None else set(int(i) for i in which)
+    nd = np.array([i for i, l in enumerate(lights.lights) if not l.delta and i in allowed],
+                  np.int64)
     if not P or not len(nd) or not (geom.present and sigma_s.max() > 0):
         return np.zeros((P, 3)), 0
     M = int(samples)

@@ -699,14 +699,14 @@ class Placer:
     """The two caches and the machinery that fills them where points need it."""
 
     def __init__(self, scene, params, caster, geom, seed=0, loaded=None, estimators=None,
-                 single_filter=None, pool=None, cache_single=True):
-        """`single_filter(points, CacheEstimate) -> CacheEstimate` edits the
-        single cache's estimates before records are made (the renderer
-        removes the point and spot lights it computes directly). `pool`: an
-        executor whose threads share the coverage queries. cache_single=False:
-        no single-scattering records (the renderer estimates it directly)."""
+                 single_skip=(), pool=None, cache_single=True):
+        """`single_skip`: LightSet indices of the lights the single cache
+        leaves out (the renderer samples them along its camera rays: point,
+        spot and, by default, sun lights; `EstimatorSettings.single_skip`).
+        `pool`: an executor whose threads share the coverage queries.
+        cache_single=False: no single-scattering records (the renderer
+        estimates all of it directly)."""
         from .estimator import EstimatorSettings, RecordEstimator
-        self.single_filter = single_filter
         self.pool = pool
         self.scene = scene
         self.params = params
@@ -722,7 +722,8 @@ class Placer:
             # by it: the occlusion-aware proxy would be work it never uses
             common = dict(directions=params.directions, steps=params.steps,
                           light_samples=params.light_samples, threads=params.threads,
-                          proxy=params.metric != "first-order", outline_fill=params.outline_fill)
+                          proxy=params.metric != "first-order", outline_fill=params.outline_fill,
+                          single_skip=tuple(single_skip))
             full = RecordEstimator(scene, EstimatorSettings(**common), caster=caster, geom=geom)
             single = RecordEstimator(scene, EstimatorSettings(multiple=False, **common),
                                      caster=caster, geom=geom)
@@ -883,8 +884,6 @@ class Placer:
                 order = order[inside]
                 est = CacheEstimate(est.L[inside], est.grad[inside], est.hess[inside],
                                     est.baseline_grad[inside])
-                if k == "single" and self.single_filter is not None:
-                    est = self.single_filter(x[order], est)
                 floor_lum = self._floor(k, est.L)
                 rec, ok = make_records(self.params, x[order], est, floor_lum, k)
                 self.stats.dropped_nonfinite += int((~ok).sum())

@@ -36,9 +36,10 @@ from .errors import SceneError
 # spheres / ellipsoids (METHOD.md).
 METHODS = ("pt", "cache1", "cache2-iso", "cache2-aniso")
 CACHE_METHODS = METHODS[1:]
-# the cache methods' single scattering: cached (the paper) or next-event
-# estimation along the camera rays (integrators/cached.py)
-SINGLE_SCATTERING = ("cache", "direct")
+# the cache methods' single scattering (integrators/cached.py): "auto" caches
+# the finite lights and samples suns along the camera rays, "cache" caches
+# every light but point and spot lights (the paper), "direct" samples all
+SINGLE_SCATTERING = ("auto", "cache", "direct")
 
 # Named starting points (RenderSettings fields). "fast": the fastest route to a
 # clean image measured on the sample scenes (docs/cache.md §8-11; statues
@@ -88,7 +89,7 @@ class RenderSettings:
     peak_cap: bool = True              # cache2: gradients capped at their quadratic's peak rise
     cache_bounces: bool = True         # cache methods: bounce rays' fog looks the multiple cache up
     surface_paths: int = 1             # cache methods: tails per camera sample (K > 1: own camera rays)
-    single_scattering: str = "cache"   # "cache" (the paper) or "direct": NEE along camera rays
+    single_scattering: str = "auto"    # "auto": suns (and point/spot lights) sampled along camera rays, the rest cached; "cache" (the paper): all but point/spot cached; "direct": none cached
     direct_samples: int = 4            # "direct": light samples per camera ray and light
     near_light: float | None = None    # single cache: NEE, not records, this close to a light (m); None: per light, where the clip would size the records (core/light_shell.py); 0: off (the paper)
     light_clip: float = 1.0            # single cache: a region reaches at most this fraction of its distance to a light

@@ -122,11 +122,14 @@ def test_settings_map_to_the_core(registered):
     p.time_budget = 2.5
     assert to_render_settings(p).time_budget == 2.5
     p.method = next(i for i, c in CORE_METHOD.items() if c == "cache2-aniso")
+    assert to_render_settings(p).single_scattering == "auto"   # the core's default
+    assert to_render_settings(p).single_scattering == RenderSettings().single_scattering
+    p.single_scattering = "CACHE"
     assert to_render_settings(p).single_scattering == "cache"
     p.single_scattering, p.direct_samples = "DIRECT", 12
     s = to_render_settings(p)
     assert (s.single_scattering, s.direct_samples) == ("direct", 12)
-    p.single_scattering = "CACHE"
+    p.single_scattering = "AUTO"
     assert s.cache_bounces
     p.cache_bounces = False
     assert not to_render_settings(p).cache_bounces

@@ -97,6 +97,38 @@ def test_direct_single_scattering_gives_the_path_tracers_answer(sun):
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
 
 
+def test_suns_are_sampled_along_the_camera_rays_by_default():
+    """single_scattering="auto" (the default): the fog box's lamp is cached
+    and its sun sampled along the camera rays, and every layer matches the
+    path tracer within noise (image means, two seeds each; record-free
+    caches, as above). The sun is 58% of the path tracer's VolumeSingle
+    here, so a sun counted twice (cached and sampled) or not at all fails.
+    Lit by the sun alone, the box gets no single cache; "cache" (the paper)
+    caches the sun."""
+    from volcache.core.scene import SunLight
+    sun = SunLight(direction=np.array([0.3, -0.4, 0.866]), irradiance=np.array([2.0, 1.5, 1.0]),
+                   angle=0.05, name="Sun")
+    sc = lamp_box()
+    sc.lights = sc.lights + [sun]
+    assert RenderSettings().single_scattering == "auto"
+    res = [render(sc, fast(spp=4, radius_min=1e-4, radius_max=1e-4, march_step=0.4,
+                           direct_samples=4, seed=s))
+           for s in (1, 2)]
+    for r in res:
+        st = r.stats
+        assert st["lights_sampled_along_rays"] == ["Sun"] and st["single_cache"]
+        assert st["records"]["single"] > 0 and st["point_light_direct_rays"] > 0
+    pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
+    assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
+    sc.lights = [sun]
+    st = render(sc, fast()).stats
+    assert not st["single_cache"] and st["records"]["single"] == 0
+    assert st["render_lookups_per_cache"]["single"] == 0 and st["records"]["multiple"] > 0
+    st = render(sc, fast(single_scattering="cache")).stats
+    assert st["single_cache"] and st["records"]["single"] > 0
+    assert st["lights_sampled_along_rays"] == []
+
+
 def test_fog_next_to_a_light_is_estimated_directly():
     """near_light: the march points that close to the lamp take their single
     scattering from light samples, not from records. With a distance that
@@ -211,13 +243,15 @@ def test_renderer_lookup_is_exact_under_one_record_and_continuous_at_a_boundary(
 def test_point_lights_are_computed_directly_not_cached():
     """A point light in the fog box: the records' single cache holds nothing
     of it (the renderer integrates it along the rays by equiangular sampling),
-    and the result matches the path tracer."""
+    so with no other light there is no single cache, and the result matches
+    the path tracer."""
     sc = lamp_box(occluder=False, floor=False)
     sc.lights = [PointLight(position=(0.2, 0.1, 1.2), intensity=(2.0, 2.0, 2.0), name="Bulb")]
     res = [render(sc, fast(spp=32, seed=s)) for s in (1, 2)]
     for r in res:
         assert r.stats["point_light_direct_rays"] > 0
-        np.testing.assert_allclose(r.records["single"].L, 0.0, atol=1e-12)
+        # no light is left for the single cache: none is placed
+        assert not r.stats["single_cache"] and len(r.records["single"]) == 0
         assert (r.records["multiple"].L > 0).any()
     pt = [render(sc, RenderSettings(spp=512, seed=s)) for s in (1, 2)]
     # rays passing close to the bulb make both estimates heavy-tailed: compare
@@ -258,7 +292,8 @@ def test_save_and_load_reproduce_the_same_image_bit_for_bit(tmp_path):
 
 def test_cli_summary_names_the_shell(tmp_path, capsys):
     """The render's summary says how far from the lamps the fog was
-    light-sampled, and says nothing of it with the shell off."""
+    light-sampled, and says nothing of it with the shell off; it names the
+    suns sampled along the camera rays (--single-scattering auto)."""
     from volcache.volcache_addon.cli import main
     scene = tmp_path / "lamp.npz"
     lamp_box().save(scene)
@@ -272,7 +307,19 @@ def test_cli_summary_names_the_shell(tmp_path, capsys):
     assert shell > 0
     assert f"lamps sampled, not cached, within {shell:.3g} m of their surfaces" in out, out
     assert main(["render", *common, "--near-light", "0"]) == 0
-    assert "lamps sampled" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "lamps sampled" not in out and "sampled along the camera rays" not in out
+    # a sun is named as sampled along the rays; alone, it leaves no single cache
+    from volcache.core.scene import SunLight
+    sc.lights = [SunLight(direction=np.array([0.0, 0.0, 1.0]), irradiance=np.ones(3),
+                          angle=0.05, name="Noon")]
+    sc.save(scene)
+    assert main(["render", *common]) == 0
+    out = capsys.readouterr().out
+    assert "sampled along the camera rays, not cached: Noon (--single-scattering)" in out, out
+    assert "records single 0," in out and "lamps sampled" not in out
+    assert main(["render", *common, "--single-scattering", "cache"]) == 0
+    assert "sampled along the camera rays" not in capsys.readouterr().out
 
 
 def test_cli_records_round_trip(tmp_path):
@@ -410,6 +457,13 @@ def test_options_the_method_does_not_use_are_named_in_a_warning():
     assert res.stats["near_light_points"] == 0
     assert ignored(render(sc, fast(single_scattering="direct", outline_fill=True)))
     assert not ignored(render(sc, fast(near_light=0.05, light_clip=0.5, outline_fill=True)))
+    # a sun alone, sampled along the camera rays ("auto"): no single cache either
+    from volcache.core.scene import SunLight
+    sc.lights = [SunLight(direction=np.array([0.0, 0.0, 1.0]), irradiance=np.ones(3),
+                          angle=0.05, name="Sun")]
+    w = ignored(render(sc, fast(light_clip=0.5)))
+    assert len(w) == 1 and "light clip acts" in w[0] and "sampled along the camera rays" in w[0]
+    assert not ignored(render(sc, fast(single_scattering="cache", light_clip=0.5)))
 
 
 def test_cancel_stops_placement():

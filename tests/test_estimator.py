@@ -526,6 +526,41 @@ def test_baseline_without_the_proxy_is_the_same_baseline():
     assert np.array_equal(base.single.grad, dg) and np.array_equal(base.single.hess, dh)
     assert not base.multiple.grad.any() and not base.multiple.hess.any()
 
+@pytest.mark.parametrize("angle", [0.6, 0.0])
+def test_single_skip_leaves_a_light_out_of_the_single_cache_only(angle):
+    """single_skip (the renderer samples a sun along its camera rays): in
+    the fog box lit by its lamp and a sun, the single estimate with the sun
+    skipped is the lamp-only box's single estimate (value, ∇L, HL,
+    baseline), to rounding; the multiple estimate still sees the medium the
+    sun lights, bit for bit the estimate without the skip. The sun matters:
+    alone it gives more single scattering than the lamp at most points. A
+    sun with a disk wide enough for grid rays to hit (light sampling, the
+    proxy's distant emitters) and one of angle 0 (closed form,
+    `delta_lights`)."""
+    from volcache.core.scene import SunLight
+    from volcache.tests.test_placement import lamp_box, medium_points
+    sun = SunLight(direction=np.array([0.3, -0.4, 0.866]), irradiance=np.array([4.0, 3.0, 2.0]),
+                   angle=angle, name="Sun")
+    lamp_only = lamp_box()
+    sc, sun_only = lamp_box(), lamp_box()
+    sc.lights = lamp_only.lights + [sun]
+    sun_only.lights = [sun]
+    pts = medium_points(sc, 8, seed=3)
+    s = dict(directions=128, steps=4, light_samples=16)
+    skip = RecordEstimator(sc, EstimatorSettings(single_skip=(1,), **s)).estimate(pts, seed=5)
+    every = RecordEstimator(sc, EstimatorSettings(**s)).estimate(pts, seed=5)
+    alone = RecordEstimator(lamp_only, EstimatorSettings(**s)).estimate(pts, seed=5)
+    for f in ("L", "grad", "hess", "baseline_grad"):
+        a, b = getattr(skip.single, f), getattr(alone.single, f)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * max(np.abs(b).max(), 1e-30))
+    assert np.array_equal(skip.multiple.L, every.multiple.L)
+    assert (skip.multiple.L > 0).all()
+    by_sun = RecordEstimator(sun_only, EstimatorSettings(**s)).estimate(pts, seed=5).single.L
+    assert (by_sun.sum(axis=1) > alone.single.L.sum(axis=1)).sum() >= 5, (by_sun, alone.single.L)
+    with pytest.raises(ValueError, match="single_skip"):
+        RecordEstimator(sc, EstimatorSettings(single_skip=(5,), **s))
+
+
 def test_patch_sums_match_differences_of_their_own_function():
     """proxy.patch_sum's factored product rule against central differences of
     Σ val · G(x) · Ω(x) for random triangles, both G kinds, far vertices."""

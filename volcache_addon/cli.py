@@ -156,13 +156,17 @@ def build_parser():
                    help=f"directions traced per cache record (default: {d.directions})")
     c.add_argument("--single-scattering", choices=core_render.SINGLE_SCATTERING,
                    default=d.single_scattering,
-                   help="cache: the paper's single-scattering cache (default); direct: light "
-                        "sampled along each camera ray instead, only multiple scattering cached "
-                        "(faster and more accurate on the sample scenes, docs/cache.md §8)")
+                   help="auto (default): sun, point and spot lights sampled along each "
+                        "camera ray, every other light in the single-scattering cache (the "
+                        "paper's cache is for finite lights; on patio.blend's sun 0.55-0.65x "
+                        "Cycles' error at equal time against 1.19x, docs/cache.md §15); cache: "
+                        "the paper's, sun lights cached too; direct: every light sampled along "
+                        "each camera ray, only multiple scattering cached (docs/cache.md §8)")
     c.add_argument("--direct-samples", type=_number(int, 1, what="an integer >= 1"),
                    default=d.direct_samples, metavar="N",
-                   help=f"with --single-scattering direct: light samples per camera ray and "
-                        f"light (default: {d.direct_samples})")
+                   help=f"light samples per camera ray and light sampled along it (sun "
+                        f"lights with auto, every light with direct; default: "
+                        f"{d.direct_samples})")
     c.add_argument("--near-light", type=_length_or_auto, default=d.near_light, metavar="M|auto",
                    help="with the single-scattering cache: march points closer than M to a "
                         "lamp's surface sample the lamps instead of looking the cache up, and "
@@ -595,8 +599,12 @@ def cmd_render(args):
                   f"(placing {result.stats['time_placing']:.2f} s, rendering "
                   f"{result.stats['time_rendering']:.2f} s)"
                   + (f", written to {args.records}" if args.records else ""))
+            along = result.stats.get("lights_sampled_along_rays") or []
+            if along and settings.single_scattering != "direct":
+                print(f"  sampled along the camera rays, not cached: "
+                      f"{', '.join(map(str, along))} (--single-scattering)")
             shell = result.stats.get("near_light", 0.0)
-            if shell > 0 and settings.single_scattering == "cache":
+            if shell > 0 and result.stats.get("single_cache"):
                 print(f"  lamps sampled, not cached, within {shell:.3g} m of their surfaces "
                       f"({result.stats['near_light_points']} march points; --near-light)")
     return EXIT_OK

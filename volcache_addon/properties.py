@@ -112,17 +112,22 @@ def _annotations():
                         "proportional to the count"),
         "single_scattering": EnumProperty(
             name="Single Scattering",
-            items=[("CACHE", "Cache", "Cache the light reaching the fog straight from the "
-                    "lamps, as the paper does"),
-                   ("DIRECT", "Direct", "Sample the lamps along each camera ray instead and "
+            items=[("AUTO", "Cache, Sample Suns", "Cache the light reaching the fog straight "
+                    "from the lamps; sample Sun lights (and point and spot lights) along "
+                    "each camera ray instead: the paper's cache is for lamps of finite size, "
+                    "and a sun's sharp light shafts need more records than sampling costs"),
+                   ("CACHE", "Cache", "Cache the light reaching the fog straight from every "
+                    "lamp but point and spot lights, Sun lights too, as the paper does"),
+                   ("DIRECT", "Direct", "Sample every lamp along each camera ray instead and "
                     "cache only the light that bounced: faster and more accurate on the "
                     "sample scenes")],
-            default="CACHE",
+            default="AUTO",
             description="How the light reaching the fog straight from the lamps is computed"),
         "direct_samples": IntProperty(
             name="Direct Samples", default=4, min=1, max=1024, soft_max=64,
-            description="With Direct single scattering: lamp samples per camera ray and "
-                        "lamp. More give smoother light shafts at a cost per sample"),
+            description="Samples per camera ray and lamp sampled along it (Sun lights "
+                        "with Cache, Sample Suns; every lamp with Direct). More give "
+                        "smoother light shafts at a cost per sample"),
         "near_light_direct": BoolProperty(
             name="Sample Lamps Up Close", default=True,
             description="With Cache single scattering: next to a lamp's surface, sample "

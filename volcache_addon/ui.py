@@ -122,22 +122,23 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(props, "single_scattering")
         sub = col.column()
-        sub.active = props.single_scattering == "DIRECT"
+        sub.active = props.single_scattering in ("DIRECT", "AUTO")
         sub.prop(props, "direct_samples")
+        cached = props.single_scattering in ("CACHE", "AUTO")
         sub = col.column()
-        sub.active = props.single_scattering == "CACHE"
+        sub.active = cached
         sub.prop(props, "near_light_direct")
         row = sub.row()
-        row.active = props.single_scattering == "CACHE" and props.near_light_direct
+        row.active = cached and props.near_light_direct
         row.prop(props, "near_light")
         if props.near_light_direct and props.near_light == 0.0:
             # 0 is not "no distance": the shell is sized per lamp (core/light_shell.py)
             hint = sub.row()
-            hint.active = props.single_scattering == "CACHE"
+            hint.active = cached
             hint.label(text=AUTO_SHELL_HINT)
         sub.prop(props, "light_clip")
         row = sub.row()
-        row.active = props.single_scattering == "CACHE" and props.method != "CACHE1"
+        row.active = cached and props.method != "CACHE1"
         row.prop(props, "outline_fill")
         col.prop(props, "cache_bounces")
         col.prop(props, "surface_paths")

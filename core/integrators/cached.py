@@ -18,9 +18,10 @@ box filter, as the path tracer's) is split at a distance t_tail:
   whose first vertex is a medium scatter on [0, t_tail]: light from an
   emitter straight to that scatter ("VolumeSingle") and everything after
   ("VolumeMultiple"), except the single scattering of point and spot
-  lights, which is not cached but estimated along the same part of the ray
-  by one equiangular sample per ray and light (`_DirectLights`: it is
-  singular at the light, 1/d², and a spot cone's edge cuts it), and the
+  lights (and, by default, sun lights), which is not cached but estimated
+  along the same part of the ray by distance samples per ray and light
+  (`_DirectLights`: it is singular at a point light, 1/d², a spot cone's
+  edge cuts it, a sun's shadows cut its shafts), and the
   single scattering at points closer than `near_light` to an area or
   sphere light's surface, where no single record may reach
   (`placement.near_lights`): those take NEAR_LIGHT_SAMPLES light samples
@@ -56,9 +57,13 @@ with generators seeded by (seed, pass, batch) and its own fork of the
 tracer, and run on the session's threads; they are splatted in plan order,
 so the image does not depend on the thread count (`core/batches.py`).
 
-single_scattering="direct" (an option; the paper, and the default, cache
-both): no single-scattering cache; `_DirectLights` estimates the
-single scattering of every light along [0, t_tail], `direct_samples`
+single_scattering: which lights' single scattering `_DirectLights` samples
+along [0, t_tail] instead of the single cache. "auto" (the default): point,
+spot and sun lights (the paper's cache is for finite lights; a sun's sharp
+shafts defeat it, docs/cache.md §15), the rest cached; a scene lit by suns
+alone places no single records. "cache" (the paper): all but point and
+spot lights cached. "direct" (an option): no single-scattering cache;
+`_DirectLights` estimates the single scattering of every light, `direct_samples`
 distance samples per ray and light (equiangular toward lights with a
 position, uniform in-medium length for the sun and the World), and only the
 multiple cache is placed and looked up. Per volume layer the single cache
@@ -311,49 +316,52 @@ class _Marcher:
 
 
 class _DirectLights:
-    """Single scattering from point and spot lights (with every_light: from
-    every light) along the cached part of the camera rays, computed directly
-    (not cached): one equiangular distance sample per ray and light (Kulla &
-    Fajardo 2012; `samples` of them with every_light) on the ray's in-medium
-    intervals of [0, t_tail], a shadow ray, the medium's transmittance both
-    ways. A pixel's samples are stratified together in the distance and on
-    the lamp (`add`). Their in-scattering is singular at the light (1/d²)
-    and cut by the spot cone's edge: no finite set of records with
-    first-order extrapolation represents it, while this estimator has
-    bounded variance.
-    The records' single cache holds the other lights (`strip` removes the
-    estimator's closed-form point/spot terms from them)."""
+    """Single scattering of the lights the single cache does not hold,
+    computed along the cached part of the camera rays (not cached): point
+    and spot lights always; sun lights too with single_scattering "auto"
+    (the default); every light with "direct". Per ray and light, `samples`
+    distance samples on the ray's in-medium intervals of [0, t_tail]
+    (equiangular toward a light with a position, Kulla & Fajardo 2012;
+    uniform in-medium length for the sun and the World), a shadow ray, the
+    medium's transmittance both ways; a pixel's samples are stratified
+    together in the distance and on the lamp (`add`).
+    Why these lights: a point or spot light's in-scattering is singular at
+    the light (1/d²) and cut by the spot cone's edge, and a sun's is cut by
+    the sharp shadows of its shafts, which the proxy cannot see (a 1.5° sun
+    is under one grid cell: no derivatives, docs/cache.md §7 item 2); the
+    paper's cache is for finite lights. No finite set of records with
+    first-order extrapolation represents them, while this estimator has
+    bounded variance (patio: docs/cache.md §15).
+    `idx` (LightSet indices) is what the records' single cache leaves out
+    (`EstimatorSettings.single_skip`)."""
 
-    def __init__(self, lights, caster, geom, every_light=False, samples=1):
-        from ..lights import PointSampler
+    def __init__(self, lights, caster, geom, mode="auto", samples=1):
+        from ..lights import PointSampler, SunSampler
         self.lights = lights
         self.caster, self.geom = caster, geom
-        # every_light (single_scattering="direct"): all lights, no single cache
+        every = mode == "direct"
+        suns = mode in ("auto", "direct")
         self.idx = [i for i, l in enumerate(lights.lights)
-                    if every_light or isinstance(l, PointSampler)]
-        self.samples = max(1, int(samples)) if every_light else 1
+                    if every or isinstance(l, PointSampler)
+                    or (suns and isinstance(l, SunSampler))]
+        # one sample per ray for point lights alone (the paper's mode), as
+        # before; a sun's shafts along a ray take `samples`
+        many = every or any(isinstance(lights.lights[i], SunSampler) for i in self.idx)
+        self.samples = max(1, int(samples)) if many else 1
         self.sigma_s = np.asarray(geom.sigma_s, np.float64)
         self.sigma_t = np.asarray(geom.sigma_t, np.float64)
 
     def __bool__(self):
         return bool(self.idx) and self.geom.present
 
-    def strip(self, x, est):
-        """Remove the point/spot lights' terms from a single-cache estimate
-        at points x (the estimator adds them in closed form, visibility by one
-        shadow ray: deterministic, so subtracting them is exact)."""
-        from ..estimator import delta_lights
+    @property
+    def cached(self):
+        """LightSet indices of the lights the single cache holds."""
+        return [i for i in range(len(self.lights.lights)) if i not in self.idx]
 
-        class _Only:
-            lights = [self.lights.lights[i] for i in self.idx]
-        if not len(x):
-            return est
-        v, g, h, _ = delta_lights(x, _Only, self.caster, self.geom, want_hess=True)
-        est.L = np.maximum(est.L - v, 0.0)
-        est.grad = est.grad - g
-        est.baseline_grad = est.baseline_grad - g
-        est.hess = est.hess - h
-        return est
+    def names(self):
+        return [getattr(self.lights.lights[i], "name", type(self.lights.lights[i]).__name__)
+                for i in self.idx]
 
     def add(self, mb, rng, out, m=1, seed=0, pass_i=0):
         """Add the estimate per ray to out (N, 3). The S samples of the m
@@ -497,23 +505,26 @@ def _plan(settings, W, H, points_per_ray):
     return out
 
 
-def _ignored_options(s, params):
+def _ignored_options(s, params, cache_single=True):
     """Warnings for options given (settings s, resolved params) that the
     chosen method does not use: a user who asks for them should know they
-    did nothing."""
+    did nothing. cache_single: whether a single-scattering cache is placed."""
     out = []
     if s.outline_fill and s.method == "cache1":
         out.append("outline fill acts on the occlusion-aware proxy of cache2-iso and "
                    "cache2-aniso; cache1 has none, so it was ignored")
-    if s.single_scattering == "direct":
+    if not cache_single:
         given = [name for name, on in (("near light", bool(s.near_light)),  # None (auto): no ask
                                        ("light clip", s.light_clip != 1.0),
                                        ("outline fill", s.outline_fill)) if on]
         if given:
             one = len(given) == 1
+            why = ("with direct single scattering there is none" if s.single_scattering == "direct"
+                   else "this scene's lights are all sampled along the camera rays (sun, point "
+                        "and spot lights), so there is none")
             out.append(f"{' and '.join(given)} {'acts' if one else 'act'} on the "
-                       "single-scattering cache; with direct single scattering there is "
-                       f"none, so {'it was' if one else 'they were'} ignored")
+                       f"single-scattering cache; {why}, so {'it was' if one else 'they were'} "
+                       "ignored")
     return out
 
 
@@ -544,7 +555,6 @@ class _Session:
     def _setup(self):
         scene, settings, caster, geom = self.scene, self.settings, self.caster, self.geom
         self.params = resolve_params(scene, settings, self.W, self.H)
-        self.warnings += _ignored_options(settings, self.params)
         loaded = None
         if settings.load_records:
             from ..records import load_cache
@@ -564,12 +574,18 @@ class _Session:
         diag = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
         self.plan = _plan(settings, self.W, self.H, np.ceil(diag / step / self.stride) + 1)
         self.tracer = _Tracer(scene, settings, caster, geom)
-        direct = settings.single_scattering == "direct"
-        self.direct = _DirectLights(self.tracer.lights, caster, geom, every_light=direct,
+        self.direct = _DirectLights(self.tracer.lights, caster, geom,
+                                    mode=settings.single_scattering,
                                     samples=settings.direct_samples)
+        # no light left for the single cache (a sun alone, with "auto"): no
+        # single records at all, as with "direct" (a scene without lights
+        # keeps its cache: a loaded one may hold light)
+        self.cache_single = (settings.single_scattering != "direct"
+                             and (bool(self.direct.cached) or not self.direct.idx))
+        self.warnings += _ignored_options(settings, self.params, self.cache_single)
         self.placer = Placer(scene, self.params, caster, geom, seed=settings.seed, loaded=loaded,
-                             single_filter=self.direct.strip if self.direct and not direct
-                             else None, pool=self.pool, cache_single=not direct)
+                             single_skip=self.direct.idx, pool=self.pool,
+                             cache_single=self.cache_single)
         self.t_place = self.t_render = 0.0
         self.sweeps = self.n_points = self.skipped = 0
 
@@ -845,7 +861,7 @@ class _Session:
             seed = int(self.settings.seed) & 0xFFFFFFFF
             rng = np.random.default_rng([seed, pass_i, b_i, 0x4EA71])
             L[n], rays = single_scattering(self.tracer.lights, self.caster, self.geom, pts[n], rng,
-                                           NEAR_LIGHT_SAMPLES)
+                                           NEAR_LIGHT_SAMPLES, which=self.direct.cached)
             out.near_light_points += len(n)
             out.near_light_rays += rays
         return L, ws, ok
@@ -903,6 +919,8 @@ class _Session:
             "march_step": self.step,
             "march_stride": self.stride,
             "single_scattering": settings.single_scattering,
+            "single_cache": self.cache_single,
+            "lights_sampled_along_rays": self.direct.names() if self.direct else [],
             "direct_samples": int(settings.direct_samples),
             "surface_paths": int(settings.surface_paths),
             "eps_user": params.eps_user,
