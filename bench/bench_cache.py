@@ -292,6 +292,8 @@ def _label(row):
         q += f" stride={row['march_stride']}"
     if row.get("single_scattering") == "direct":
         q += f" direct={row['direct_samples']}"
+    elif row.get("single_scattering") == "auto":
+        q += f" auto={row['direct_samples']}"
     if row.get("cache_bounces") is False:
         q += " no-cache-bounces"
     if (row.get("surface_paths") or 1) > 1:
@@ -446,11 +448,13 @@ def main(argv=None):
                     help="the cache runs' march stride (core/integrators/cached.py; default: "
                          "the renderer's)")
     ap.add_argument("--ref-spp", type=int, default=1024, help="Cycles reference spp")
-    ap.add_argument("--single-scattering", choices=("cache", "direct"), default=None,
-                    help="the cache runs' single scattering: cached (the paper, the default) or "
-                         "estimated directly along the camera rays (RenderSettings)")
+    ap.add_argument("--single-scattering", choices=("cache", "auto", "direct"), default="cache",
+                    help="the cache runs' single scattering (RenderSettings): cached (the "
+                         "paper's comparison, this bench's default, sun lights cached too), "
+                         "auto (the renderer's default: sun lights sampled along the camera "
+                         "rays) or direct (every light sampled along them)")
     ap.add_argument("--direct-samples", type=int, default=None,
-                    help="with --single-scattering direct: light samples per camera ray")
+                    help="light samples per camera ray for the lights sampled along it")
     ap.add_argument("--no-cache-bounces", dest="cache_bounces", action="store_false",
                     help="the cache runs path-trace the fog of surfaces' bounce rays "
                          "(RenderSettings.cache_bounces off)")
@@ -614,8 +618,7 @@ def main(argv=None):
             extra = {} if max_ratio is None else {"max_ratio": max_ratio}
             if args.march_stride is not None:
                 extra["march_stride"] = args.march_stride
-            if args.single_scattering is not None:
-                extra["single_scattering"] = args.single_scattering
+            extra["single_scattering"] = args.single_scattering
             if args.direct_samples is not None:
                 extra["direct_samples"] = args.direct_samples
             extra["cache_bounces"] = args.cache_bounces
