@@ -160,12 +160,15 @@ class RenderSettings:
 class RenderResult:
     """Images are float32, row 0 = top. `layers["Combined"]` is (H, W, 4).
     `records`: the cache methods' caches {"single": Records, "multiple":
-    Records} (None for pt), for save_cache and the add-on's Empties."""
+    Records} (None for pt), for save_cache and the add-on's Empties;
+    `cache_meta`: what a saved cache file should record of the settings
+    that made it (save_cache's meta; a load checks its lights)."""
 
     layers: dict
     stats: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     records: dict | None = None
+    cache_meta: dict | None = None
 
     @property
     def combined(self):

@@ -287,8 +287,8 @@ class VOLCACHE_OT_build_cache(bpy.types.Operator):
                     scene, settings, progress=lambda f, phase="": wm.progress_update(100 * f))
             finally:
                 wm.progress_end()
-            save_cache(path, result.records, {"method": settings.method, "seed": settings.seed,
-                                              "scene": context.scene.name})
+            save_cache(path, result.records, dict(result.cache_meta or {},
+                                                  scene=context.scene.name))
         except Cancelled:
             self.report({'WARNING'}, "VolCache: Build Cache cancelled; nothing was written")
             return {'CANCELLED'}

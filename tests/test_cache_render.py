@@ -290,6 +290,37 @@ def test_save_and_load_reproduce_the_same_image_bit_for_bit(tmp_path):
     assert c.stats["uncovered_lookups"] == 0
 
 
+def test_a_loaded_cache_must_hold_the_lights_this_render_does_not_sample(tmp_path):
+    """A cache built with the sun in its single records ("cache") would
+    count the sun twice in a render that samples it along the rays
+    ("auto"): that load is refused, naming the file, the lights and the
+    setting to use; with the setting it was built with it renders bit for
+    bit. A file from before the lights were recorded counts as "cache"."""
+    from volcache.core.scene import SunLight
+    sc = lamp_box()
+    sc.lights = sc.lights + [SunLight(direction=np.array([0.3, -0.4, 0.866]),
+                                      irradiance=np.ones(3), angle=0.05, name="Sun")]
+    a = render(sc, fast(single_scattering="cache"))
+    assert a.cache_meta["lights_sampled_along_rays"] == []
+    path = tmp_path / "paper.npz"
+    save_cache(path, a.records, a.cache_meta)
+    with pytest.raises(SceneError) as e:
+        render(sc, fast(load_records=str(path)))
+    msg = str(e.value)
+    assert "paper.npz" in msg and "'Sun'" in msg and "Single Scattering 'cache'" in msg, msg
+    b = render(sc, fast(single_scattering="cache", load_records=str(path)))
+    np.testing.assert_array_equal(a.combined, b.combined)
+    old = tmp_path / "old.npz"
+    save_cache(old, a.records, {"method": "cache2-aniso"})
+    with pytest.raises(SceneError, match="twice or not at all"):
+        render(sc, fast(load_records=str(old)))
+    c = render(sc, fast())
+    assert c.cache_meta["lights_sampled_along_rays"] == ["Sun"]
+    save_cache(path, c.records, c.cache_meta)
+    d = render(sc, fast(load_records=str(path)))
+    np.testing.assert_array_equal(c.combined, d.combined)
+
+
 def test_cli_summary_names_the_shell(tmp_path, capsys):
     """The render's summary says how far from the lamps the fog was
     light-sampled, and says nothing of it with the shell off; it names the

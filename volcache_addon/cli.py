@@ -555,10 +555,8 @@ def cmd_render(args):
                 png.write_png_preview(png_path, result.combined, staged=staged)
             if args.records:
                 from ..core.records import save_cache
-                cache_meta = {"method": settings.method, "eps_single": settings.eps_single,
-                              "eps_multiple": settings.eps_multiple, "seed": settings.seed,
-                              "directions": settings.directions,
-                              "scene": scene.name or os.path.basename(args.scene)}
+                cache_meta = dict(result.cache_meta or {},
+                                  scene=scene.name or os.path.basename(args.scene))
                 exr.atomic_write(args.records, lambda tmp: save_cache(
                     tmp, result.records or {}, meta=cache_meta), ".npz", staged)
             t_write = time.perf_counter() - t2

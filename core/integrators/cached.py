@@ -582,12 +582,43 @@ class _Session:
         # keeps its cache: a loaded one may hold light)
         self.cache_single = (settings.single_scattering != "direct"
                              and (bool(self.direct.cached) or not self.direct.idx))
+        if loaded is not None and self.cache_single and len(loaded.get("single", ())):
+            self._check_loaded_lights(settings.load_records, meta)
         self.warnings += _ignored_options(settings, self.params, self.cache_single)
         self.placer = Placer(scene, self.params, caster, geom, seed=settings.seed, loaded=loaded,
                              single_skip=self.direct.idx, pool=self.pool,
                              cache_single=self.cache_single)
         self.t_place = self.t_render = 0.0
         self.sweeps = self.n_points = self.skipped = 0
+
+    def _check_loaded_lights(self, path, meta):
+        """A loaded single cache holds the lights it was built with: if this
+        render samples others along its camera rays, its records would count
+        a light twice or not at all, so refuse it with what to change."""
+        saved = meta.get("lights_sampled_along_rays")
+        mode = meta.get("single_scattering")
+        if saved is None:    # files from before docs/cache.md §15: the paper's mode
+            mode = "cache"
+            saved = _DirectLights(self.tracer.lights, self.caster, self.geom, mode=mode).names()
+        now = self.direct.names()
+        if sorted(map(str, saved)) != sorted(map(str, now)):
+            def say(names):
+                return ", ".join(f"'{n}'" for n in names) if names else "no light"
+            raise SceneError(
+                f"the cache file '{path}' was built with {say(saved)} sampled along the camera "
+                f"rays (Single Scattering '{mode or 'unknown'}') and its single-scattering "
+                f"records hold the other lights; this render samples {say(now)} "
+                f"('{self.settings.single_scattering}'), so they would count a light twice or "
+                f"not at all. Render with Single Scattering '{mode or 'as it was built'}' "
+                "(--single-scattering), or build the cache again")
+
+    def cache_meta(self):
+        """What a saved cache file records of the settings that made it."""
+        s = self.settings
+        return {"method": s.method, "seed": s.seed, "eps_single": s.eps_single,
+                "eps_multiple": s.eps_multiple, "directions": s.directions,
+                "single_scattering": s.single_scattering,
+                "lights_sampled_along_rays": self.direct.names()}
 
     def close(self):
         if self.pool is not None:
@@ -964,7 +995,7 @@ def render_cached(scene, settings, progress=None, cancel=None, preview=None):
     finally:
         session.close()
     result = RenderResult(layers=layers, stats=session.stats(), warnings=session.warnings,
-                          records=session.placer.records())
+                          records=session.placer.records(), cache_meta=session.cache_meta())
     session.report(1.0, "rendering")
     return result
 
@@ -980,4 +1011,4 @@ def place_records(scene, settings, progress=None, cancel=None):
         session.close()
     session.report(1.0, "placing records")
     return RenderResult(layers={}, stats=session.stats(), warnings=session.warnings,
-                        records=records)
+                        records=records, cache_meta=session.cache_meta())
