@@ -167,6 +167,7 @@ from .errors import Cancelled, SceneError
 from .interpolation import RadianceCache, extrapolate
 from .light_shell import shell_distances
 from .records import Records
+from .sampling import rows
 from .valid_region import (LUMA, default_radius_limits, first_order_regions, peak_cap,
                            second_order_regions)
 
@@ -442,11 +443,19 @@ def light_distances(scene, x, within=np.inf):
 def _near_bound(x, centre, r):
     """Indices of the points x within r of centre (all of them for r = inf),
     and their offsets from it."""
-    q = x - np.asarray(centre, np.float64)
+    c = np.asarray(centre, np.float64)
     if not np.isfinite(r):
-        return np.arange(len(x)), q
-    i = np.flatnonzero(np.einsum("ij,ij->i", q, q) < r * r)
-    return i, q[i]
+        return np.arange(len(x)), x - c
+    # per axis, offsets only for the points kept: every march point asks (2x
+    # faster than offsetting all of them); the bound is only a pre-test
+    d0 = x[:, 0] - c[0]
+    d2 = d0 * d0
+    for a in (1, 2):
+        da = x[:, a] - c[a]
+        da *= da
+        d2 += da
+    i = np.flatnonzero(d2 < r * r)
+    return i, rows(x, i) - c
 
 
 def near_lights(scene, x, distance):

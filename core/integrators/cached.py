@@ -111,7 +111,7 @@ from ..interpolation import RadianceCache
 from ..nee import single_scattering
 from ..placement import CACHES, Placer, near_lights, resolve_params
 from ..render import RenderResult
-from ..sampling import PixelStrata, dot, pixel_offsets
+from ..sampling import PixelStrata, dot, pixel_offsets, rows
 from ..silhouettes import pixel_boxes
 from .path_tracer import PASS_SPP, PROGRESS_EVERY, _geometry, _Tracer
 
@@ -306,12 +306,22 @@ class _Marcher:
         a = (c[ray] + q * k) * self.step
         b = np.minimum(a + self.step, Lm[ray])
         s = a + rng.random(len(ray)) * (b - a)
-        t, found = self.geom.locate(starts[ray], ends[ray], s)
+        t, found = self.geom.locate(rows(starts, ray), rows(ends, ray), s)
         keep = found & (b > a)
-        ray, s, t, wlen = ray[keep], s[keep], t[keep], k * (b - a)[keep]
-        mb.ray, mb.q = ray, q[keep]
-        mb.x = o[ray] + d[ray] * t[:, None]
-        mb.w = wlen[:, None] * np.exp(-self.sigma_t[None, :] * s[:, None])
+        wlen = b - a
+        if not keep.all():
+            ray, q, s, t, wlen = ray[keep], q[keep], s[keep], t[keep], wlen[keep]
+        if k > 1:
+            wlen *= k
+        mb.ray, mb.q = ray, q
+        # `rows` (take): row gathers by index are several times faster than o[ray]
+        mb.x = rows(o, ray)
+        mb.x += rows(d, ray) * t[:, None]
+        sig = self.sigma_t
+        if np.all(sig == sig[0]):    # grey medium: one exponential per point
+            mb.w = np.repeat((wlen * np.exp(-sig[0] * s))[:, None], 3, axis=1)
+        else:
+            mb.w = wlen[:, None] * np.exp(-sig[None, :] * s[:, None])
         return mb
 
 
@@ -818,13 +828,13 @@ class _Session:
             for li, k, idx, wk in ((1, "single", None, 1.0), (2, "multiple", sel, float(km))):
                 if k not in self.placer.active:
                     continue
-                pts, ray = (mb.x, mb.ray) if idx is None else (mb.x[idx], mb.ray[idx])
+                pts, ray = (mb.x, mb.ray) if idx is None else (rows(mb.x, idx), mb.ray[idx])
                 if k == "single" and self.params.shell > 0:
                     L, ws, ok = self._single_near_lights(pts, pass_i, b_i, caches[k], out)
                 else:
                     L, ws, ok = caches[k].lookup(pts)
                     out.lookups[k] += len(pts)
-                val = (mb.w if idx is None else mb.w[idx]) * L * wk
+                val = (mb.w if idx is None else rows(mb.w, idx)) * L * wk
                 _add_to(acc.values[li:li + 1], ray, val[None])
                 px = mb.pixel[ray] - lo
                 bad = (~ok).astype(float)
