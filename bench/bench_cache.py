@@ -310,6 +310,8 @@ def _label(row):
         q += " fill"    # cache1 has no proxy: the option does nothing there
     if row.get("error_floor") is not None:
         q += f" floor={row['error_floor']:g}"
+    if row.get("multiple_gradient") not in (None, 1.0):   # rows before it: 1
+        q += f" mgrad={row['multiple_gradient']:g}"
     return f"{row['method']} {kind}={row['eps'][0]:g},{row['eps'][1]:g}{q}"
 
 
@@ -485,6 +487,10 @@ def main(argv=None):
                          "metres, or 'auto' (per lamp, core/light_shell.py; the default, as "
                          "RenderSettings.near_light's; 0: off, as in the runs before "
                          "docs/cache.md §14)")
+    ap.add_argument("--multiple-gradient", type=float, default=None,
+                    help="the multiple cache's gradient factor (RenderSettings."
+                         "multiple_gradient; default: the renderer's 0.5; 1: the paper's, "
+                         "as in the runs before docs/cache.md §7 item 9)")
     ap.add_argument("--error-floor", type=float, default=None,
                     help="the metric's luminance floor, a fraction of the cache's mean "
                          "(RenderSettings.error_floor; default 0.05)")
@@ -628,6 +634,8 @@ def main(argv=None):
                 extra["radius_max"] = args.radius_max
             if args.error_floor is not None:
                 extra["error_floor"] = args.error_floor
+            if args.multiple_gradient is not None:
+                extra["multiple_gradient"] = args.multiple_gradient
             if args.light_clip is not None:
                 extra["light_clip"] = args.light_clip
             if args.outline_fill:
@@ -663,7 +671,7 @@ def main(argv=None):
                        near_light=st.get("near_light"), near_light_auto=s.near_light is None,
                        radius_max=args.radius_max,
                        error_floor=args.error_floor, light_clip=s.light_clip,
-                       outline_fill=s.outline_fill,
+                       outline_fill=s.outline_fill, multiple_gradient=s.multiple_gradient,
                        directions=args.directions, seconds=sec, cpu_seconds=cpu, steal=steal,
                        placing=st["time_placing"],
                        rendering=st["time_rendering"], records=st["records"],

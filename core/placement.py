@@ -148,6 +148,18 @@ the volume passes split: patio VolumeMultiple 1.106/1.111/1.116 -> 1.013/
 statues 1.13/1.71/1.45e-2 -> 1.02/1.71/1.46e-2 (132 of 399 capped), same
 records and time; fog_box (seed 2) multiple 1.069 -> 1.039.
 
+Multiple gradients (`multiple_gradient`, RenderSettings' default 0.5; 1: the
+paper's). The multiple cache's stored ∇L (every method's: cache1's baseline
+gradient too, so the comparison stays fair) is scaled by this factor after
+its region is sized; it extrapolates L_i + f ∇L_i · (x − x_i). One
+estimate of the multiple-scattering gradient is too noisy, and too steep
+next to the medium's walls and surfaces, for the regions it is extrapolated
+over: with the full gradient the multiple cache is 4-8% bright on the
+sample scenes at any ε or direction count measured, and f = 0.5 lowers its
+RMSE by 31-36% on statues, patio and fog_box and halves the excess
+(docs/cache.md §7 item 9). The regions are the metric's, from the full
+estimate; the single cache is untouched.
+
 Radius limits. r_max = diag / 10 (valid_region.default_radius_limits).
 r_min defaults to the larger of diag / 2000 and the footprint of one pixel
 at the distance from the camera to the centre of the scene's bounds: a
@@ -216,6 +228,7 @@ class CacheParams:
     near_light: tuple = ()    # single cache, per light: no records this close to it (`near_lights`)
     light_clip: float = 1.0   # single cache: regions reach at most this fraction of the distance to a light
     outline_fill: bool = False  # second order: the estimator's `outline_fill` (docs/cache.md §13)
+    multiple_gradient: float = 1.0  # multiple cache: stored gradients x this (module docstring)
 
     @property
     def shell(self):
@@ -301,7 +314,8 @@ def resolve_params(scene, settings, width, height):
                        weight_kind=getattr(settings, "cache_weight", "smooth"),
                        threads=int(settings.threads), diag=diag,
                        light_clip=float(getattr(settings, "light_clip", 1.0)),
-                       outline_fill=bool(getattr(settings, "outline_fill", False)))
+                       outline_fill=bool(getattr(settings, "outline_fill", False)),
+                       multiple_gradient=float(getattr(settings, "multiple_gradient", 1.0)))
     near = getattr(settings, "near_light", 0.0)     # RenderSettings' default: None, per light
     if near is None:
         params.near_light = auto_shell(scene, params)
@@ -349,6 +363,10 @@ def make_records(params, positions, est, floor_lum, which):
         s = peak_cap(axes, radii, np.einsum("c,nci->ni", LUMA, grad),
                      np.einsum("c,ncij->nij", LUMA, hess))
         grad = grad * s[:, None, None]
+    if which == "multiple" and params.multiple_gradient != 1.0:
+        # the multiple cache's gradients are shrunk (module docstring, "Multiple
+        # gradients"); regions were sized above with the full estimate
+        grad = grad * params.multiple_gradient
     return Records(position=positions, L=L, grad=grad, hess=hess, axes=axes, radii=radii), ok
 
 

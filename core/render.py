@@ -94,6 +94,7 @@ class RenderSettings:
     near_light: float | None = None    # single cache: NEE, not records, this close to a light (m); None: per light, where the clip would size the records (core/light_shell.py); 0: off (the paper)
     light_clip: float = 1.0            # single cache: a region reaches at most this fraction of its distance to a light
     outline_fill: bool = False         # cache2: the emitters' share the proxy drops at their outlines (docs/cache.md §13)
+    multiple_gradient: float = 0.5     # multiple cache: stored gradients x this (placement docstring; 1: the paper's)
     load_records: str | None = None    # a cache file (save_cache) to start from
 
     def validate(self):
@@ -132,6 +133,10 @@ class RenderSettings:
                                                     and self.near_light >= 0):
                 raise SceneError(f"near light distance must be >= 0 (0 = off), got "
                                  f"{self.near_light}")
+            if not (np.isfinite(self.multiple_gradient) and 0 <= self.multiple_gradient <= 1):
+                raise SceneError(f"multiple gradient must be in [0, 1] (a factor on the "
+                                 f"multiple cache's gradients; 1: the paper's), got "
+                                 f"{self.multiple_gradient}")
             if not (np.isfinite(self.light_clip) and 0 < self.light_clip <= 1):
                 raise SceneError(f"light clip must be in (0, 1] (a fraction of a record's "
                                  f"distance to the nearest light), got {self.light_clip}")

@@ -158,6 +158,10 @@ def test_settings_map_to_the_core(registered):
     s = to_render_settings(p)
     assert (s.light_clip, s.error_floor) == (0.5, pytest.approx(0.34))
     p.light_clip, p.error_floor = d.light_clip, d.error_floor
+    assert s.multiple_gradient == pytest.approx(d.multiple_gradient)   # the core's default
+    p.multiple_gradient = 1.0
+    assert to_render_settings(p).multiple_gradient == 1.0
+    p.multiple_gradient = d.multiple_gradient
     assert to_render_settings(p).outline_fill is d.outline_fill is False
     p.outline_fill = True
     assert to_render_settings(p).outline_fill is True

@@ -117,7 +117,7 @@ def test_suns_are_sampled_along_the_camera_rays_by_default():
     for r in res:
         st = r.stats
         assert st["lights_sampled_along_rays"] == ["Sun"] and st["single_cache"]
-        assert st["records"]["single"] > 0 and st["point_light_direct_rays"] > 0
+        assert st["records"]["single"] > 0 and st["direct_light_rays"] > 0
     pt = [render(sc, RenderSettings(spp=256, seed=s)) for s in (1, 2)]
     assert_means_match(res, pt, ("VolumeSingle", "VolumeMultiple", "Combined"))
     sc.lights = [sun]
@@ -249,7 +249,7 @@ def test_point_lights_are_computed_directly_not_cached():
     sc.lights = [PointLight(position=(0.2, 0.1, 1.2), intensity=(2.0, 2.0, 2.0), name="Bulb")]
     res = [render(sc, fast(spp=32, seed=s)) for s in (1, 2)]
     for r in res:
-        assert r.stats["point_light_direct_rays"] > 0
+        assert r.stats["direct_light_rays"] > 0
         # no light is left for the single cache: none is placed
         assert not r.stats["single_cache"] and len(r.records["single"]) == 0
         assert (r.records["multiple"].L > 0).any()
@@ -691,7 +691,7 @@ def test_batches_on_threads_give_the_same_image(monkeypatch):
     for name in ("Combined", "VolumeSingle", "VolumeMultiple", "Coverage"):
         np.testing.assert_array_equal(one.layers[name], two.layers[name], err_msg=name)
     for k in ("render_lookups", "bounce_lookups", "extension_rays", "shadow_rays",
-              "uncovered_lookups", "point_light_direct_rays"):
+              "uncovered_lookups", "direct_light_rays"):
         assert one.stats[k] == two.stats[k], k
 
 

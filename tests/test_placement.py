@@ -508,3 +508,33 @@ def test_sample_scene_shafts_cost_records(name, bpy_empty):
     print(name, stats)
     assert stats[True][0] > 1.3 * stats[False][0], stats
     assert stats[True][1] > stats[False][1], stats
+
+
+@pytest.mark.parametrize("method", ["cache2-aniso", "cache1"])
+def test_multiple_gradient_scales_the_multiple_caches_stored_gradients(method):
+    """multiple_gradient f: the multiple cache's records store f times the
+    gradient they would have (after the peak cap), with the same values and
+    regions (sized from the full estimate); the single cache is untouched.
+    Every method's, so the comparison with cache1 stays fair."""
+    from volcache.core.estimator import CacheEstimate
+    from volcache.core.placement import make_records as place_records_of
+    sc = lamp_box()
+    rng = np.random.default_rng(4)
+    n = 12
+    est = CacheEstimate(L=rng.uniform(0.1, 1, (n, 3)), grad=rng.normal(0, 0.3, (n, 3, 3)),
+                        hess=rng.normal(0, 0.5, (n, 3, 3, 3)),
+                        baseline_grad=rng.normal(0, 0.3, (n, 3, 3)))
+    est.hess = 0.5 * (est.hess + np.swapaxes(est.hess, -1, -2))
+    pos = medium_points(sc, n, seed=4)
+    full = resolve_params(sc, RenderSettings(method=method, multiple_gradient=1.0), 16, 12)
+    half = resolve_params(sc, RenderSettings(method=method, multiple_gradient=0.5), 16, 12)
+    assert (full.multiple_gradient, half.multiple_gradient) == (1.0, 0.5)
+    for which, f in (("multiple", 0.5), ("single", 1.0)):
+        a, _ = place_records_of(full, pos, est, 0.0, which)
+        b, _ = place_records_of(half, pos, est, 0.0, which)
+        np.testing.assert_array_equal(a.L, b.L)
+        np.testing.assert_array_equal(a.radii, b.radii)
+        np.testing.assert_allclose(b.grad, f * a.grad, rtol=1e-15, atol=0)
+        assert np.abs(a.grad).max() > 0
+    with pytest.raises(SceneError, match=r"multiple gradient must be in \[0, 1\]"):
+        RenderSettings(method=method, multiple_gradient=1.5).validate()

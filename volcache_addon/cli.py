@@ -185,6 +185,14 @@ def build_parser():
                         "0.5 with --near-light 0.24 and --error-floor 0.34 gave statues.blend "
                         "0.37x Cycles' error at equal time; around small lamps it places many "
                         "more records, docs/cache.md §12)")
+    c.add_argument("--multiple-gradient", type=_number(float, 0, 1, what="a factor in [0, 1]"),
+                   default=d.multiple_gradient, metavar="F",
+                   help=f"the multiple-scattering cache's gradients are scaled by F before "
+                        f"they extrapolate (default: {d.multiple_gradient:g}; 1: the paper's). "
+                        "One estimate of them is too noisy, and too steep next to the fog's "
+                        "walls, for the regions it spans: 0.5 gave 31-36%% lower multiple-"
+                        "scattering error on statues, patio and fog_box (docs/cache.md §7 "
+                        "item 9)")
     c.add_argument("--outline-fill", action="store_true",
                    help="cache2 methods: give the single cache's derivatives back the share of "
                         "each lamp or emissive mesh that the proxy drops at its outline (off: "
@@ -499,6 +507,7 @@ def cmd_render(args):
                         direct_samples=args.direct_samples, cache_bounces=args.cache_bounces,
                         near_light=args.near_light, light_clip=args.light_clip,
                         outline_fill=args.outline_fill,
+                        multiple_gradient=args.multiple_gradient,
                         error_floor=args.error_floor,
                         radius_min=args.radius_min, radius_max=args.radius_max,
                         load_records=args.load_records)

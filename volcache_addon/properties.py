@@ -160,6 +160,13 @@ def _annotations():
                         "wide then light the fog around them as bright as they should; "
                         "with Sample Lamps Up Close at 0.24 m it reached the statues "
                         "sample's error with the fewest records (docs/cache.md section 13)"),
+        "multiple_gradient": FloatProperty(
+            name="Multiple Gradient", default=0.5, min=0.0, max=1.0,
+            description="The multiple-scattering cache's gradients are scaled by this "
+                        "before they extrapolate (1: the paper's). One estimate of them is "
+                        "too noisy, and too steep next to the fog's walls, for the regions "
+                        "it spans: 0.5 left the sample scenes' multiple scattering 31-36% "
+                        "closer to Cycles (docs/cache.md section 7, item 9)"),
         "error_floor": FloatProperty(
             name="Error Floor", default=0.05, min=0.0, max=100.0, soft_max=1.0,
             description="Records darker than this fraction of their cache's mean are sized "
@@ -263,6 +270,7 @@ CACHE_FIELDS = {
     "light_clip": "light_clip",
     "outline_fill": "outline_fill",
     "error_floor": "error_floor",
+    "multiple_gradient": "multiple_gradient",
 }
 
 

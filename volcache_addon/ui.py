@@ -149,6 +149,7 @@ class VOLCACHE_RENDER_PT_cache(VolCachePanel, bpy.types.Panel):
         col.prop(props, "radius_min")
         col.prop(props, "radius_max")
         col.prop(props, "error_floor")
+        col.prop(props, "multiple_gradient")
 
 
 class VOLCACHE_RENDER_PT_output(VolCachePanel, bpy.types.Panel):

@@ -627,7 +627,7 @@ class _Session:
         s = self.settings
         return {"method": s.method, "seed": s.seed, "eps_single": s.eps_single,
                 "eps_multiple": s.eps_multiple, "directions": s.directions,
-                "single_scattering": s.single_scattering,
+                "single_scattering": s.single_scattering, "multiple_gradient": s.multiple_gradient,
                 "lights_sampled_along_rays": self.direct.names()}
 
     def close(self):
@@ -975,12 +975,13 @@ class _Session:
             "placement": ps.as_dict(),
             "extension_rays": self.tracer.rays,
             "shadow_rays": self.tracer.shadow_rays,
-            "point_light_direct_rays": getattr(self, "direct_rays", 0),
+            "direct_light_rays": getattr(self, "direct_rays", 0),   # _DirectLights' shadow rays
             "tail_camera_rays": getattr(self, "tail_rays", 0),
             "near_light": params.shell,
             "near_light_lights": list(params.near_light),
             "light_clip": params.light_clip,
             "outline_fill": params.outline_fill,
+            "multiple_gradient": params.multiple_gradient,
             "near_light_points": getattr(self, "near_light_points", 0),
             "near_light_rays": getattr(self, "near_light_rays", 0),
         }
