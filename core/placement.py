@@ -156,8 +156,8 @@ estimate of the multiple-scattering gradient is too noisy, and too steep
 next to the medium's walls and surfaces, for the regions it is extrapolated
 over: with the full gradient the multiple cache is 4-8% bright on the
 sample scenes at any ε or direction count measured, and f = 0.5 lowers its
-RMSE by 31-36% on statues, patio and fog_box and halves the excess
-(docs/cache.md §7 item 9). The regions are the metric's, from the full
+RMSE by 31-36% on statues, patio and fog_box (11% on world_fog) and its
+excess (patio +4.8 -> +1.4%, fog_box +8.3 -> +5.6%; docs/cache.md §7 item 9). The regions are the metric's, from the full
 estimate; the single cache is untouched.
 
 Radius limits. r_max = diag / 10 (valid_region.default_radius_limits).
