@@ -98,15 +98,21 @@ LAYER_KEYS = ("VolumeSingle", "VolumeMultiple")
 
 
 def _near_arg(text):
-    """--near-light: a length, or 'auto' (None)."""
-    return None if text.strip().lower() == "auto" else float(text)
+    """--near-light: a length >= 0, or 'auto' (None), as the CLI parses it."""
+    _importable()
+    from volcache.volcache_addon.cli import _length_or_auto
+    return _length_or_auto(text)
 
 
-def _import():
+def _importable():
     try:
         import volcache  # noqa: F401
     except ImportError:
         sys.path.insert(0, str(ROOT.parent))
+
+
+def _import():
+    _importable()
     from volcache.core.render import RenderSettings, render
     from volcache.volcache_addon.blend_io import load_blend
     # import everything a render will use now: `render` imports its
