@@ -358,16 +358,13 @@ class _DirectLights:
         # before; a sun's shafts along a ray take `samples`
         many = every or any(isinstance(lights.lights[i], SunSampler) for i in self.idx)
         self.samples = max(1, int(samples)) if many else 1
+        # LightSet indices of the lights the single cache holds
+        self.cached = [i for i in range(len(lights.lights)) if i not in self.idx]
         self.sigma_s = np.asarray(geom.sigma_s, np.float64)
         self.sigma_t = np.asarray(geom.sigma_t, np.float64)
 
     def __bool__(self):
         return bool(self.idx) and self.geom.present
-
-    @property
-    def cached(self):
-        """LightSet indices of the lights the single cache holds."""
-        return [i for i in range(len(self.lights.lights)) if i not in self.idx]
 
     def names(self):
         return [getattr(self.lights.lights[i], "name", type(self.lights.lights[i]).__name__)
